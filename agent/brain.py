@@ -1,0 +1,128 @@
+"""One robot's controller between its messages and the pure laws of ``control``.
+
+Holds the only state a robot keeps from tick to tick: which neighbours are edges (the
+hysteresis graph is robot-local) and whether its graph has started (rule 1 applies on the
+first tick it has any neighbour in range). No I/O and no clock: the node feeds it decoded
+messages and publishes what it returns, and the vectorised simulator reproduces it exactly.
+
+Information model (the simulator models the same): a command for odometry tick k uses the
+robot's own state of tick k, the projection agents the world computed at tick k, and the
+neighbours' states it has received. In lockstep those are exactly the neighbours' tick k-1
+states (none at k = 0: at t = 0 nobody has heard from anybody yet).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from zflock import protocol
+from zflock.agent import control
+from zflock.config import Scenario
+
+
+class Decision(NamedTuple):
+    u: float
+    tau: float
+    neighbours: list[int]  # N_i used, ascending ids
+    neighbour_ticks: list[int]
+    obstacles: list[int]  # obstacles whose agents were used
+    theta_ref: float
+
+
+def agents_to_arrays(agents: Sequence[protocol.ProjectionAgent]) -> control.ProjectionAgents:
+    """ProjectionAgent messages -> control.ProjectionAgents arrays (B,), in the order given."""
+    if not agents:
+        return control.empty_agents()
+    a = np.array(
+        [[g.x, g.y, g.vx, g.vy, g.v, g.theta, g.theta_dot, g.theta_ddot, g.distance] for g in agents], dtype=float
+    )
+    return control.ProjectionAgents(a[:, 0:2], a[:, 2:4], a[:, 4], a[:, 5], a[:, 6], a[:, 7], a[:, 8])
+
+
+def agents_to_messages(beta: control.ProjectionAgents, obstacle_ids: np.ndarray) -> list[protocol.ProjectionAgent]:
+    return [
+        protocol.ProjectionAgent(
+            obstacle=int(obstacle_ids[b]),
+            x=float(beta.q[b, 0]),
+            y=float(beta.q[b, 1]),
+            vx=float(beta.velocity[b, 0]),
+            vy=float(beta.velocity[b, 1]),
+            v=float(beta.v[b]),
+            theta=float(beta.theta[b]),
+            theta_dot=float(beta.theta_dot[b]),
+            theta_ddot=float(beta.theta_ddot[b]),
+            distance=float(beta.distance[b]),
+        )
+        for b in range(beta.v.shape[0])
+    ]
+
+
+class Brain:
+    """The controller of robot ``robot_id`` in scenario ``scn``."""
+
+    def __init__(self, robot_id: int, scn: Scenario) -> None:
+        self.id = robot_id
+        self.params = scn.params
+        self.is_leader = np.array([scn.leader is not None and scn.leader.id == robot_id])
+        self.v_r = scn.leader.v_r if scn.leader is not None else 0.0
+        self.edges: set[int] = set()
+        self.started = False
+
+    def reset(self) -> None:
+        """Forget the graph (a restarted robot starts its graph afresh)."""
+        self.edges.clear()
+        self.started = False
+
+    def decide(
+        self,
+        odom: protocol.Odometry,
+        neighbours: Sequence[protocol.RobotState],
+        agents: Sequence[protocol.ProjectionAgent],
+    ) -> Decision:
+        """Commands for ``odom`` from one state per neighbour (any order) and the sensed agents."""
+        p = self.params
+        nbs = sorted((s for s in neighbours if s.id != self.id), key=lambda s: s.id)
+        ids = np.array([s.id for s in nbs], dtype=np.int64)
+        nb = np.array([[s.x, s.y, s.theta, s.v] for s in nbs], dtype=float).reshape(-1, 4)
+        q = np.array([[odom.x, odom.y]])
+        d = q - nb[:, 0:2]
+        r = np.hypot(d[:, 0], d[:, 1])
+        in_range = r < p.R
+        was = np.array([i in self.edges for i in ids.tolist()], dtype=bool)
+        present = control.hysteresis_edges(was, r, np.full(r.shape, not self.started), p)
+        if in_range.any():
+            self.started = True
+        self.edges = set(ids[present].tolist())
+
+        agents = sorted(agents, key=lambda g: g.obstacle)
+        beta = agents_to_arrays(agents)
+        t = odom.t_ns * 1e-9
+        e = int(present.sum())
+        cmd = control.commands(
+            theta=np.array([odom.theta]),
+            v=np.array([odom.v]),
+            w=np.array([odom.w]),
+            q=q,
+            owner=np.zeros(e, dtype=np.int64),
+            q_nb=nb[present, 0:2],
+            theta_nb=nb[present, 2],
+            v_nb=nb[present, 3],
+            beta_owner=np.zeros(len(agents), dtype=np.int64),
+            beta=beta,
+            theta_r=p.theta_r + p.theta_r_rate * t,
+            theta_r_rate=p.theta_r_rate,
+            is_leader=self.is_leader,
+            v_r=self.v_r,
+            p=p,
+        )
+        used = [s for s, keep in zip(nbs, present.tolist()) if keep]
+        return Decision(
+            float(cmd.u[0]),
+            float(cmd.tau[0]),
+            [s.id for s in used],
+            [s.tick for s in used],
+            [g.obstacle for g in agents],
+            float(cmd.theta_ref[0]),
+        )

@@ -1,0 +1,349 @@
+"""The paper's bounded flocking laws as pure numpy functions: the robot's brain.
+
+No I/O, no clock, no globals. Every function works on *edge lists* so that the same code runs
+inside one robot process (M = 1 robot, its E received neighbours) and in the vectorised
+simulator (M = N robots, all E directed edges at once): an edge e belongs to robot ``owner[e]``
+and carries the neighbour's state. Shapes are in the comments: (M,) per robot, (E,) per edge,
+(B,) per obstacle projection agent.
+
+Headings are continuous reals and are never wrapped here (READINGS: wrapping makes tau jump at
++-pi); wrap only for display and metrics.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from zflock.config import LawParams
+
+# I0 = integral of exp(-x^2 / (1 - x^2)) over (-1, 1), the bump's area (READINGS: ~1.20690).
+# 200-point Gauss-Legendre: the integrand is C-infinity with all derivatives vanishing at +-1.
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(200)
+_GL_X.setflags(write=False)
+_GL_W.setflags(write=False)
+I0 = float(np.sum(_GL_W * np.exp(-(_GL_X**2) / (1.0 - _GL_X**2))))
+
+
+# --------------------------------------------------------------------------- saturations
+
+
+def saturate(s: np.ndarray, L: float, M: float) -> np.ndarray:
+    """Linear saturation sigma_k (paper, PROBLEM FORMULATION, i-iii).
+
+    Odd, nondecreasing, the identity on [-L, L], |sigma| <= M. For L < M the tail is
+    L + (M - L) tanh((|s| - L) / (M - L)): continuous, C^1 at L, strictly below M. L = M is the
+    plain clip (the READINGS default).
+    """
+    s = np.asarray(s, dtype=float)
+    if L >= M:
+        return np.clip(s, -M, M)
+    mag = np.abs(s)
+    tail = L + (M - L) * np.tanh((mag - L) / (M - L))
+    return np.where(mag <= L, s, np.sign(s) * tail)
+
+
+# --------------------------------------------------------------------------- coordination function
+
+
+class Bump(NamedTuple):
+    """Derived constants of phi: p1 < 0 on (r0, a), p2 > 0 on (A, R0); centres s0, s1; half widths h1, h2."""
+
+    p1: float
+    p2: float
+    s0: float
+    s1: float
+    h1: float
+    h2: float
+
+
+def bump(p: LawParams) -> Bump:
+    """p1 = -U_M/(h1 I0), p2 = +U_M/(h2 I0) so U falls from U_M to 0 on (r0, a) and rises back on (A, R0) (READINGS)."""
+    h1 = (p.a - p.r0) / 2.0
+    h2 = (p.R0 - p.A) / 2.0
+    return Bump(-p.U_M / (h1 * I0), p.U_M / (h2 * I0), (p.r0 + p.a) / 2.0, (p.R0 + p.A) / 2.0, h1, h2)
+
+
+def _bump_kernel(x: np.ndarray) -> np.ndarray:
+    """exp(-x^2/(1-x^2)) on |x| < 1, 0 elsewhere. x: any shape."""
+    inside = np.abs(x) < 1.0
+    xs = np.where(inside, x, 0.0)
+    return np.where(inside, np.exp(-(xs**2) / (1.0 - xs**2)), 0.0)
+
+
+def _bump_integral(x: np.ndarray) -> np.ndarray:
+    """F(x) = integral of the kernel from -1 to clip(x, -1, 1). x: (K,) -> (K,)."""
+    x = np.clip(np.asarray(x, dtype=float), -1.0, 1.0)
+    half = (x + 1.0) / 2.0  # (K,)
+    nodes = half[..., None] * (_GL_X + 1.0) - 1.0  # (K, 200) nodes mapped onto [-1, x]
+    partial = half * np.sum(_GL_W * _bump_kernel(nodes), axis=-1)
+    return np.where(x >= 1.0, I0, partial)  # the full integral is I0 exactly, not a re-rounded copy
+
+
+def phi(r: np.ndarray, p: LawParams, *, repulsive_only: bool = False) -> np.ndarray:
+    """phi(s) = dU/ds, the bump function of the paper's SIMULATION section. r: (E,) -> (E,).
+
+    Zero below r0, on the dead zone [a, A] and beyond R0. ``repulsive_only`` keeps only the
+    (r0, a) branch: obstacle agents never attract (READINGS, Obstacles).
+    """
+    b = bump(p)
+    r = np.asarray(r, dtype=float)
+    out = b.p1 * _bump_kernel((r - b.s0) / b.h1)
+    if not repulsive_only:
+        out = out + b.p2 * _bump_kernel((r - b.s1) / b.h2)
+    return out
+
+
+def phi_max(p: LawParams) -> float:
+    """max |phi| (the bump peaks at its centre): the gradient bound used in the speed-law bound."""
+    b = bump(p)
+    return max(abs(b.p1), abs(b.p2))
+
+
+def coordination(r: np.ndarray, p: LawParams) -> np.ndarray:
+    """U(r) = U_M + integral_0^r phi (READINGS; properties P1-P4, dead zone [a, A]). r: (E,) -> (E,)."""
+    b = bump(p)
+    r = np.asarray(r, dtype=float)
+    flat = r.reshape(-1)
+    # p1 h1 = -U_M/I0 and p2 h2 = U_M/I0; written as fractions of I0 so that the dead zone is
+    # exactly 0 (the full quadrature reproduces I0 to the bit).
+    fallen = _bump_integral((flat - b.s0) / b.h1) / I0  # 0 .. 1 across (r0, a)
+    risen = _bump_integral((flat - b.s1) / b.h2) / I0  # 0 .. 1 across (A, R0)
+    return (p.U_M * ((1.0 - fallen) + risen)).reshape(r.shape)
+
+
+def coordination_gradient(q_i: np.ndarray, q_j: np.ndarray, p: LawParams, *, repulsive_only: bool = False) -> np.ndarray:
+    """grad_{q_i} U(||q_i - q_j||) = phi(r) (q_i - q_j)/r; zero at r = 0. q_i, q_j: (E, 2) -> (E, 2)."""
+    d = q_i - q_j  # (E, 2)
+    r = np.hypot(d[:, 0], d[:, 1])  # (E,)
+    scale = np.divide(phi(r, p, repulsive_only=repulsive_only), r, out=np.zeros_like(r), where=r > 0)
+    return d * scale[:, None]
+
+
+# --------------------------------------------------------------------------- neighbour graph
+
+
+def hysteresis_edges(was_edge: np.ndarray, r: np.ndarray, initial: np.ndarray, p: LawParams) -> np.ndarray:
+    """The neighbour graph's edge rule (paper, PROBLEM FORMULATION, rules 1-4; R = R0).
+
+    was_edge, initial: (E,) bool; r: (E,) -> (E,) bool.
+    Rule 1 (``initial``): an edge iff eps1 < r < R - eps2. Later, rule 3: an absent edge is added
+    when r < R - eps2; rule 4: a present edge is kept while r < R; rule 2 (its "(0)" read as
+    "(t)", READINGS): removed once r >= R.
+    """
+    R = p.R
+    rule1 = (r > p.eps1) & (r < R - p.eps2)
+    later = np.where(was_edge, r < R, r < R - p.eps2)
+    return np.where(initial, rule1, later)
+
+
+# --------------------------------------------------------------------------- obstacle projection agents
+
+
+class ProjectionAgents(NamedTuple):
+    """The beta-agents of (robot, obstacle) pairs. All (B,) except q and velocity (B, 2)."""
+
+    q: np.ndarray  # projection point on the circle
+    velocity: np.ndarray  # mu P v e(theta)
+    v: np.ndarray  # signed speed v r |sin alpha| / ||q_i - O||
+    theta: np.ndarray  # heading theta_i + alpha -+ pi/2 (continuous, near theta_i)
+    theta_dot: np.ndarray
+    theta_ddot: np.ndarray
+    distance: np.ndarray  # ||q_i - q_hat||: robot to obstacle surface
+
+
+def project_on_circle(
+    q: np.ndarray,
+    theta: np.ndarray,
+    v: np.ndarray,
+    w: np.ndarray,
+    u: np.ndarray,
+    centre: np.ndarray,
+    radius: np.ndarray,
+) -> ProjectionAgents:
+    """Projection agent of a robot onto a circular obstacle (paper, Avoidance of Obstacles).
+
+    q (B, 2), theta/v/w/u (B,): the robot of each pair; centre (B, 2), radius (B,): its obstacle.
+    Position mu q + (1 - mu) O with mu = r/||q - O|| (the paper's "O_r" is O_k); velocity
+    mu P v e(theta), P = I - a a^T, a = (q - O)/||q - O|| (Olfati-Saber's beta-agent; the paper's
+    speed denominator ||q_r - q_jobs|| is a typo, READINGS).
+
+    The heading theta_hat = theta + alpha -+ pi/2 equals the bearing to O -+ pi/2, so its rates are
+    the bearing's: beta' = (d x d')/|d|^2 and beta'' = (d x d'')/|d|^2 - 2 (d x d')(d . d')/|d|^4
+    with d = O - q, d' = -v e(theta), d'' = -(u e(theta) + v w e_perp(theta)). ``u`` is the speed
+    command in force (a zero-order hold, so the one applied over the last step): our choice,
+    since the new command depends on theta_hat'' itself.
+    """
+    d = centre - q  # (B, 2)
+    dist_c = np.hypot(d[:, 0], d[:, 1])  # (B,) robot to centre, > radius outside the obstacle
+    mu = radius / dist_c
+    q_hat = mu[:, None] * q + (1.0 - mu)[:, None] * centre
+    c, s = np.cos(theta), np.sin(theta)
+    bearing = np.arctan2(d[:, 1], d[:, 0])
+    alpha = np.angle(np.exp(1j * (bearing - theta)))  # wrapped to (-pi, pi]: a relative angle
+    v_hat = v * radius * np.abs(np.sin(alpha)) / dist_c
+    theta_hat = theta + alpha + np.where(alpha > 0, -np.pi / 2, np.pi / 2)
+    a_unit = -d / dist_c[:, None]
+    e = np.stack([c, s], axis=1)
+    e_perp_a = e - np.sum(e * a_unit, axis=1)[:, None] * a_unit  # P e(theta)
+    velocity = (mu * v)[:, None] * e_perp_a
+    dd = -v[:, None] * e  # d'
+    ddd = -(u[:, None] * e + (v * w)[:, None] * np.stack([-s, c], axis=1))  # d''
+    d2 = dist_c**2
+    cross1 = d[:, 0] * dd[:, 1] - d[:, 1] * dd[:, 0]
+    cross2 = d[:, 0] * ddd[:, 1] - d[:, 1] * ddd[:, 0]
+    dot1 = np.sum(d * dd, axis=1)
+    theta_dot = cross1 / d2
+    theta_ddot = cross2 / d2 - 2.0 * cross1 * dot1 / d2**2
+    return ProjectionAgents(q_hat, velocity, v_hat, theta_hat, theta_dot, theta_ddot, dist_c - radius)
+
+
+# --------------------------------------------------------------------------- the control laws
+
+
+def speed_law(
+    theta: np.ndarray,
+    v: np.ndarray,
+    q: np.ndarray,
+    owner: np.ndarray,
+    q_nb: np.ndarray,
+    v_nb: np.ndarray,
+    p: LawParams,
+    *,
+    repulsive_only: bool = False,
+) -> np.ndarray:
+    """Speed law u_i = -sum_j grad_{q_i}U . e(theta_i) - sum_j sigma1(v_i - v_j) (paper, eq. proto.1sdesign.speed).
+
+    theta, v: (M,), q: (M, 2) the robots; owner: (E,) int robot index of each edge; q_nb (E, 2),
+    v_nb (E,) the neighbour (or obstacle agent) at the other end. Returns (M,) the sum over each
+    robot's edges (summed in edge order, so a robot and the simulator add the same terms in the
+    same order when edges are sorted by neighbour id). With ``repulsive_only`` it is the obstacle
+    form (eq. obs.speed) over projection agents.
+    """
+    m = theta.shape[0]
+    grad = coordination_gradient(q[owner], q_nb, p, repulsive_only=repulsive_only)  # (E, 2)
+    along = grad[:, 0] * np.cos(theta[owner]) + grad[:, 1] * np.sin(theta[owner])  # (E,)
+    per_edge = -along - saturate(v[owner] - v_nb, p.L1, p.M1)
+    return np.bincount(owner, weights=per_edge, minlength=m)
+
+
+def heading_law(
+    theta: np.ndarray,
+    w: np.ndarray,
+    owner: np.ndarray,
+    theta_nb: np.ndarray,
+    theta_r: np.ndarray,
+    theta_r_dot: np.ndarray,
+    theta_r_ddot: np.ndarray,
+    p: LawParams,
+) -> np.ndarray:
+    """Heading law tau_i = theta_r'' - sigma2(theta_i' - theta_r') - k/(n_i+1) [(n_i+1) theta_i - sum theta_j - theta_r] (eq. tauidesign).
+
+    theta, w, theta_r, theta_r_dot, theta_r_ddot: (M,); owner (E,), theta_nb (E,) -> (M,).
+    n_i is the robot's neighbour count (robots only; obstacle agents enter through theta_r).
+    """
+    m = theta.shape[0]
+    n = np.bincount(owner, minlength=m).astype(float)
+    sum_nb = np.bincount(owner, weights=theta_nb, minlength=m)
+    consensus = (n + 1.0) * theta - sum_nb - theta_r
+    return theta_r_ddot - saturate(w - theta_r_dot, p.L2, p.M2) - p.k_theta / (n + 1.0) * consensus
+
+
+def leader_law(v: np.ndarray, v_r: float, p: LawParams) -> np.ndarray:
+    """Leader speed law u_l = -sigma1(v_l - v_r) (paper, SIMULATION, obstacle study). v: (M,) -> (M,)."""
+    return -saturate(v - v_r, p.L1, p.M1)
+
+
+class Commands(NamedTuple):
+    u: np.ndarray  # (M,)
+    tau: np.ndarray  # (M,)
+    sensing: np.ndarray  # (M,) bool: at least one obstacle agent was used
+    theta_ref: np.ndarray  # (M,) the theta_r the heading law used (flock reference or mean obstacle heading)
+
+
+def commands(
+    theta: np.ndarray,
+    v: np.ndarray,
+    w: np.ndarray,
+    q: np.ndarray,
+    owner: np.ndarray,
+    q_nb: np.ndarray,
+    theta_nb: np.ndarray,
+    v_nb: np.ndarray,
+    beta_owner: np.ndarray,
+    beta: ProjectionAgents,
+    theta_r: float,
+    theta_r_rate: float,
+    is_leader: np.ndarray,
+    v_r: float,
+    p: LawParams,
+) -> Commands:
+    """Both laws for M robots from their own states, their neighbours' edges and their sensed obstacle agents.
+
+    Own state theta, v, w (M,), q (M, 2). Robot edges (E,): owner, q_nb (E, 2), theta_nb, v_nb —
+    only edges the hysteresis rule kept. Obstacle agents (B,): beta_owner and ``beta`` (only the
+    sensed ones). is_leader (M,) bool. The flock reference is theta_r + theta_r_rate t, passed as
+    its current value ``theta_r`` and rate.
+
+    While a robot senses obstacles (READINGS, Obstacles): the obstacle terms are added to its
+    speed law; theta_r, theta_r' and theta_r'' in its heading law become the mean projection
+    heading and the means of its rates, with the normalisation k/(n_i+1) over robot neighbours
+    kept. The leader uses the leader law instead of the speed law only while it senses nothing.
+    """
+    m = theta.shape[0]
+    u = speed_law(theta, v, q, owner, q_nb, v_nb, p)
+    u_obs = speed_law(theta, v, q, beta_owner, beta.q, beta.v, p, repulsive_only=True)
+    n_obs = np.bincount(beta_owner, minlength=m)
+    sensing = n_obs > 0
+    u = u + u_obs
+    u = np.where(is_leader & ~sensing, leader_law(v, v_r, p), u)
+
+    def obstacle_mean(x: np.ndarray) -> np.ndarray:
+        return np.bincount(beta_owner, weights=x, minlength=m) / np.maximum(n_obs, 1)
+
+    ref = np.where(sensing, obstacle_mean(beta.theta), theta_r)
+    ref_dot = np.where(sensing, obstacle_mean(beta.theta_dot), theta_r_rate)
+    ref_ddot = np.where(sensing, obstacle_mean(beta.theta_ddot), 0.0)
+    tau = heading_law(theta, w, owner, theta_nb, ref, ref_dot, ref_ddot, p)
+    return Commands(u, tau, sensing, ref)
+
+
+def empty_agents() -> ProjectionAgents:
+    z = np.zeros(0)
+    z2 = np.zeros((0, 2))
+    return ProjectionAgents(z2, z2, z, z, z, z, z)
+
+
+# --------------------------------------------------------------------------- bounds and energy
+
+
+def speed_bound(n_neighbours: np.ndarray | int, n_obstacles: np.ndarray | int, p: LawParams) -> np.ndarray:
+    """|u_i| <= (n_i + n_obs,i)(max|phi| + M1): each edge adds one bounded gradient and one sigma1 (paper, Remark after Thm 3.1)."""
+    return (np.asarray(n_neighbours) + np.asarray(n_obstacles)) * (phi_max(p) + p.M1)
+
+
+def heading_bound(theta_r_ddot: np.ndarray | float, heading_spread: np.ndarray | float, p: LawParams) -> np.ndarray:
+    """|tau_i| <= |theta_r''| + M2 + k_theta * spread, spread = max(|theta_i - theta_j|, |theta_i - theta_r|).
+
+    The bracket divided by (n_i + 1) is an average of n_i + 1 differences. The paper takes all
+    headings in [-pi, pi], i.e. spread <= 2 pi (Remark after Thm 3.2).
+    """
+    return np.abs(theta_r_ddot) + p.M2 + p.k_theta * np.asarray(heading_spread)
+
+
+def lyapunov_v1(r_edges: np.ndarray, v: np.ndarray, p: LawParams) -> float:
+    """V1 = 1/2 sum_i sum_{j in N_i} U(r_ij) + 1/2 sum_i v_i^2 over directed edges r_edges (E,) and speeds v (N,)."""
+    return 0.5 * float(np.sum(coordination(r_edges, p))) + 0.5 * float(np.dot(v, v))
+
+
+def v1_max(v0: np.ndarray, p: LawParams) -> float:
+    """The paper's V1max = 1/2 sum v_i(0)^2 + N(N-1)/2 U(R0 - eps2) (MAIN RESULTS)."""
+    n = v0.shape[0]
+    return 0.5 * float(np.dot(v0, v0)) + n * (n - 1) / 2.0 * float(coordination(np.array([p.R - p.eps2]), p)[0])
+
+
+def wrap_angle(x: np.ndarray) -> np.ndarray:
+    """Wrap to (-pi, pi]: for display and metrics only, never inside the laws."""
+    return np.angle(np.exp(1j * np.asarray(x, dtype=float)))
+

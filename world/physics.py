@@ -1,0 +1,67 @@
+"""The robots' physics: the second-order unicycle q' = v e(theta), theta' = w, v' = u, w' = tau.
+
+Pure numpy, vectorised over robots. Commands are held constant over a step (zero-order hold, as
+a digital controller applies them) and the state is integrated with classical RK4.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+
+class State(NamedTuple):
+    """True state of N robots; every field (N,). Headings are continuous (never wrapped)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    theta: np.ndarray
+    v: np.ndarray
+    w: np.ndarray
+
+    @property
+    def q(self) -> np.ndarray:
+        """Positions (N, 2)."""
+        return np.stack([self.x, self.y], axis=1)
+
+    def copy(self) -> "State":
+        return State(*(a.copy() for a in self))
+
+
+def _derivative(s: np.ndarray, u: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """s: (5, N) rows x, y, theta, v, w -> ds/dt (5, N)."""
+    _, _, theta, v, w = s
+    return np.stack([v * np.cos(theta), v * np.sin(theta), w, u, tau])
+
+
+def rk4_step(state: State, u: np.ndarray, tau: np.ndarray, dt: float) -> State:
+    """One RK4 step of length dt [s] under zero-order-hold commands u, tau (N,)."""
+    s = np.stack(state)  # (5, N)
+    k1 = _derivative(s, u, tau)
+    k2 = _derivative(s + 0.5 * dt * k1, u, tau)
+    k3 = _derivative(s + 0.5 * dt * k2, u, tau)
+    k4 = _derivative(s + dt * k3, u, tau)
+    nxt = s + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return State(*nxt)
+
+
+class Clipped(NamedTuple):
+    u: np.ndarray  # (N,) applied
+    tau: np.ndarray  # (N,) applied
+    u_clipped: np.ndarray  # (N,) bool: the command exceeded u_max
+    tau_clipped: np.ndarray  # (N,) bool
+
+
+def apply_limits(u: np.ndarray, tau: np.ndarray, u_max: float, tau_max: float) -> Clipped:
+    """Actuator limits: clip |u| <= u_max, |tau| <= tau_max and say which commands were clipped.
+
+    A non-finite command (NaN or inf from a faulty controller) is applied as 0 and counted as clipped.
+    """
+    bad_u = ~np.isfinite(u)
+    bad_tau = ~np.isfinite(tau)
+    u_ok = np.where(bad_u, 0.0, u)
+    tau_ok = np.where(bad_tau, 0.0, tau)
+    u_out = np.clip(u_ok, -u_max, u_max)
+    tau_out = np.clip(tau_ok, -tau_max, tau_max)
+    return Clipped(u_out, tau_out, bad_u | (u_out != u_ok), bad_tau | (tau_out != tau_ok))

@@ -1,0 +1,304 @@
+"""Scenario configuration: msgspec Structs loaded from TOML, validated on load.
+
+A scenario is every parameter of the paper plus the initial state and the runtime settings.
+Unknown keys and out-of-range values are refused with a message naming the key (msgspec
+reports the path, e.g. ``$.params.R0``). Built-in scenarios live in ``zflock/scenarios/*.toml``;
+anything that takes a scenario takes a built-in name or a path.
+"""
+
+from __future__ import annotations
+
+import math
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+from msgspec import Meta, Struct
+
+from zflock.errors import ScenarioError
+
+Positive = Annotated[float, Meta(gt=0)]
+NonNegative = Annotated[float, Meta(ge=0)]
+
+
+class _Conf(Struct, forbid_unknown_fields=True, frozen=True, kw_only=True):
+    def __post_init__(self) -> None:
+        # NaN passes no Meta bound but must not pass at all; +-inf only where a bound allows it.
+        for name in self.__struct_fields__:
+            value = getattr(self, name)
+            values = value if isinstance(value, tuple) else (value,)
+            for v in values:
+                if isinstance(v, float) and math.isnan(v):
+                    raise ValueError(f"{name} is NaN")
+                if isinstance(v, float) and math.isinf(v) and name not in _INFINITE_OK:
+                    raise ValueError(f"{name} must be finite")
+
+
+_INFINITE_OK = {"u_max", "tau_max"}
+
+
+class LawParams(_Conf):
+    """Parameters of the coordination function, saturations and heading law (paper, SIMULATION)."""
+
+    r0: Positive = 1.0  # collision radius; U -> U_M as r -> r0+
+    a: Positive = 3.0  # start of the dead zone [a, A]
+    A: Positive = 6.0  # end of the dead zone
+    R0: Positive = 8.0  # cohesion radius; U -> U_M as r -> R0-
+    U_M: Positive = 15.0  # maximum of U (also the theorem's energy bound)
+    eps1: Positive = 1.0  # initial-graph lower hysteresis, r0 <= eps1 < a
+    eps2: Positive = 2.0  # edge-creation margin, 0 < eps2 <= R0 - a
+    L1: Positive = 1.0  # sigma1 is the identity on [-L1, L1] ...
+    M1: Positive = 1.0  # ... and bounded by M1
+    L2: Positive = 1.0
+    M2: Positive = 1.0
+    k_theta: Positive = 1.5
+    theta_r: float = math.pi / 2  # desired flock heading at t = 0 [rad]
+    theta_r_rate: float = 0.0  # its constant rate [rad/s]: theta_r(t) = theta_r + rate * t
+    sensing_range: Positive = 3.0  # a robot senses an obstacle whose surface is closer than this [m]
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not (self.r0 < self.a <= self.A < self.R0):
+            raise ValueError("need r0 < a <= A < R0 (params.r0, params.a, params.A, params.R0)")
+        if not (self.r0 <= self.eps1 < self.a):
+            raise ValueError("need r0 <= eps1 < a (params.eps1)")
+        if not (self.eps2 <= self.R0 - self.a):
+            raise ValueError("need 0 < eps2 <= R0 - a (params.eps2)")
+        if self.L1 > self.M1:
+            raise ValueError("need L1 <= M1 (params.L1)")
+        if self.L2 > self.M2:
+            raise ValueError("need L2 <= M2 (params.L2)")
+
+    @property
+    def R(self) -> float:
+        """Communication / graph range R = R0 (paper, MAIN RESULTS)."""
+        return self.R0
+
+
+class Leader(_Conf):
+    """Robot ``id`` drives the flock at ``v_r`` while it senses no obstacle (obstacle study)."""
+
+    id: Annotated[int, Meta(ge=0)] = 0
+    v_r: float = 0.2
+
+
+class Obstacle(_Conf):
+    x: float
+    y: float
+    radius: Positive
+
+
+class Limits(_Conf):
+    """Actuator limits the world applies (clips are counted). Infinite by default: the laws are
+    bounded by design, so the paper's studies never clip."""
+
+    u_max: Positive = math.inf
+    tau_max: Positive = math.inf
+
+
+class Timing(_Conf):
+    dt: Annotated[float, Meta(gt=0, le=1.0)] = 0.01  # integration / lockstep tick [s]
+    duration: Annotated[float, Meta(gt=0, le=1e6)] = 100.0  # simulated time [s]
+
+
+class Runtime(_Conf):
+    """How the distributed runtime runs this scenario (ignored by ``zflock sim``)."""
+
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    control_hz: Annotated[float, Meta(gt=0, le=10_000)] = 50.0  # realtime robot control loop
+    world_hz: Annotated[float, Meta(gt=0, le=10_000)] = 100.0  # realtime world integration
+    time_scale: Annotated[float, Meta(gt=0, le=1000)] = 1.0  # simulated s per wall s (realtime)
+    cell_size: Positive = 4.0  # side of a key-space grid cell [m]
+    subscribe_margin: NonNegative = 2.0  # cells cover range + margin; re-subscribe after margin/2 [m]
+    stale_after: Positive = 0.5  # realtime: a neighbour state older than this is ignored [s]
+
+
+class CirclesLayout(_Conf, tag="circles", tag_field="layout"):
+    """The paper's start: x_i = G sin(pi (i-1)/G + pi), y_i = G cos(...), G = 4 for i < 6 else 8."""
+
+    robots: Annotated[int, Meta(ge=1, le=1_000_000)] = 15
+    theta_range: tuple[float, float] = (-math.pi, math.pi)
+    speed_range: tuple[float, float] = (0.0, 1.0)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("theta_range", "speed_range"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"{name}: lower end {lo} above upper end {hi}")
+
+
+class RandomLayout(_Conf, tag="random", tag_field="layout"):
+    """Seeded random start: each new robot within link range of an earlier one (connected G(0)),
+    at least ``spacing`` from all."""
+
+    robots: Annotated[int, Meta(ge=1, le=1_000_000)] = 30
+    spacing: Positive = 3.5  # minimum pairwise distance [m]
+    link: Positive = 5.5  # each robot is placed within this of an earlier one [m]; < R0 - eps2
+    theta_range: tuple[float, float] = (-math.pi, math.pi)
+    speed_range: tuple[float, float] = (0.0, 1.0)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.link <= self.spacing:
+            raise ValueError(f"link {self.link} must exceed spacing {self.spacing}")
+        for name in ("theta_range", "speed_range"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"{name}: lower end {lo} above upper end {hi}")
+
+
+class RobotStart(_Conf, array_like=False):
+    x: float
+    y: float
+    theta: float = 0.0
+    v: float = 0.0
+    w: float = 0.0
+
+
+class ExplicitLayout(_Conf, tag="explicit", tag_field="layout"):
+    """A start given robot by robot (e.g. replayed from a recording)."""
+
+    robot: list[RobotStart]
+
+
+Layout = CirclesLayout | RandomLayout | ExplicitLayout
+
+
+class Scenario(_Conf):
+    name: str = "custom"
+    description: str = ""
+    seed: Annotated[int, Meta(ge=0, le=2**63 - 1)] = 0
+    params: LawParams = LawParams()
+    timing: Timing = Timing()
+    limits: Limits = Limits()
+    runtime: Runtime = Runtime()
+    leader: Leader | None = None
+    obstacles: list[Obstacle] = []
+    init: Layout = CirclesLayout()
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        n = robot_count(self.init)
+        if self.leader is not None and self.leader.id >= n:
+            raise ValueError(f"leader.id {self.leader.id} is not a robot id (0..{n - 1})")
+
+    @property
+    def ticks(self) -> int:
+        return int(round(self.timing.duration / self.timing.dt))
+
+    @property
+    def robots(self) -> int:
+        return robot_count(self.init)
+
+
+def robot_count(layout: Layout) -> int:
+    return len(layout.robot) if isinstance(layout, ExplicitLayout) else layout.robots
+
+
+BUILTINS_PACKAGE = "zflock.scenarios"
+
+
+def builtin_names() -> list[str]:
+    return sorted(
+        p.name.removesuffix(".toml")
+        for p in resources.files(BUILTINS_PACKAGE).iterdir()
+        if p.name.endswith(".toml")
+    )
+
+
+def scenario_text(name_or_path: str | Path) -> tuple[str, str]:
+    """Return (TOML text, where it came from) for a built-in name or a file path."""
+    name = str(name_or_path)
+    if name in builtin_names():
+        return resources.files(BUILTINS_PACKAGE).joinpath(f"{name}.toml").read_text(), f"built-in {name}"
+    path = Path(name)
+    if not path.is_file():
+        raise ScenarioError(
+            f"no scenario {name!r}: not a built-in ({', '.join(builtin_names())}) and no such file"
+        )
+    try:
+        return path.read_text(), str(path)
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"cannot read scenario {path}: {exc}") from exc
+
+
+def parse_scenario(text: str, origin: str = "<string>") -> Scenario:
+    try:
+        return msgspec.toml.decode(text, type=Scenario)
+    except msgspec.ValidationError as exc:
+        raise ScenarioError(f"{origin}: {exc}") from exc
+    except (msgspec.DecodeError, ValueError) as exc:  # TOML syntax errors
+        raise ScenarioError(f"{origin}: not valid TOML: {exc}") from exc
+
+
+def with_overrides(scn: Scenario, *, seed: int | None = None, robots: int | None = None) -> Scenario:
+    """Apply the CLI's ``--seed``/``--robots``; re-validated like a file."""
+    if seed is not None:
+        if not 0 <= seed < 2**63:
+            raise ScenarioError(f"--seed {seed}: must be in [0, 2**63)")
+        scn = msgspec.structs.replace(scn, seed=seed)
+    if robots is not None:
+        if isinstance(scn.init, ExplicitLayout):
+            raise ScenarioError("--robots cannot change an explicit layout")
+        if not 1 <= robots <= 1_000_000:
+            raise ScenarioError(f"--robots {robots}: must be in [1, 1000000]")
+        scn = msgspec.structs.replace(scn, init=msgspec.structs.replace(scn.init, robots=robots))
+    # Round-trip through the validator so overrides obey the same rules as files.
+    return parse_scenario(to_toml(scn), "overrides")
+
+
+def load_scenario(name_or_path: str | Path, *, seed: int | None = None, robots: int | None = None) -> Scenario:
+    text, origin = scenario_text(name_or_path)
+    return with_overrides(parse_scenario(text, origin), seed=seed, robots=robots)
+
+
+def to_toml(scn: Scenario) -> str:
+    """The full scenario as TOML (recorded in every MCAP file; ``load`` of it gives ``scn`` back)."""
+    return _toml_dump(msgspec.to_builtins(scn))
+
+
+def _toml_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        if math.isnan(v):
+            return "nan"
+        return repr(v)
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, str):
+        return msgspec.json.encode(v).decode()  # a JSON string is a valid TOML basic string
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _toml_dump(d: dict, prefix: str = "") -> str:
+    # Scalars first, then tables, then arrays of tables: the order TOML requires.
+    lines: list[str] = []
+    tables: list[tuple[str, dict]] = []
+    arrays: list[tuple[str, list]] = []
+    for k, v in d.items():
+        if v is None:
+            continue
+        if isinstance(v, dict):
+            tables.append((k, v))
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            arrays.append((k, v))
+        else:
+            lines.append(f"{k} = {_toml_value(v)}")
+    out = "\n".join(lines)
+    for k, v in tables:
+        name = f"{prefix}{k}"
+        out += f"\n\n[{name}]\n" + _toml_dump(v, name + ".")
+    for k, items in arrays:
+        name = f"{prefix}{k}"
+        for item in items:
+            out += f"\n\n[[{name}]]\n" + _toml_dump(item, name + ".")
+    return out.strip() + "\n"
