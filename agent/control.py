@@ -68,8 +68,11 @@ def bump(p: LawParams) -> Bump:
 def _bump_kernel(x: np.ndarray) -> np.ndarray:
     """exp(-x^2/(1-x^2)) on |x| < 1, 0 elsewhere. x: any shape."""
     inside = np.abs(x) < 1.0
-    xs = np.where(inside, x, 0.0)
-    return np.where(inside, np.exp(-(xs**2) / (1.0 - xs**2)), 0.0)
+    out = np.zeros(np.shape(x))
+    # Only the (usually few) points inside the bump pay for the exp: most edges sit in the dead zone.
+    xs = np.asarray(x)[inside]
+    out[inside] = np.exp(-(xs**2) / (1.0 - xs**2))
+    return out
 
 
 def _bump_integral(x: np.ndarray) -> np.ndarray:
@@ -116,9 +119,46 @@ def coordination(r: np.ndarray, p: LawParams) -> np.ndarray:
 def coordination_gradient(q_i: np.ndarray, q_j: np.ndarray, p: LawParams, *, repulsive_only: bool = False) -> np.ndarray:
     """grad_{q_i} U(||q_i - q_j||) = phi(r) (q_i - q_j)/r; zero at r = 0. q_i, q_j: (E, 2) -> (E, 2)."""
     d = q_i - q_j  # (E, 2)
-    r = np.hypot(d[:, 0], d[:, 1])  # (E,)
+    gx, gy = _gradient_xy(d[:, 0], d[:, 1], np.hypot(d[:, 0], d[:, 1]), p, repulsive_only)
+    return np.stack([gx, gy], axis=1)
+
+
+def _gradient_xy(dx: np.ndarray, dy: np.ndarray, r: np.ndarray, p: LawParams, repulsive_only: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The gradient's components from the offsets q_i - q_j = (dx, dy) (E,) and their norms r (E,)."""
     scale = np.divide(phi(r, p, repulsive_only=repulsive_only), r, out=np.zeros_like(r), where=r > 0)
-    return d * scale[:, None]
+    return dx * scale, dy * scale
+
+
+# Distances are needed exactly (as np.hypot gives them) only near the places below; elsewhere any
+# value within this relative error gives the same commands and the same graph.
+DISTANCE_REL_TOL = 1e-9
+
+
+def _within_tol(r: np.ndarray, spans: tuple[tuple[float, float], ...]) -> np.ndarray:
+    """r (E,) >= 0 -> (E,) bool: r is within DISTANCE_REL_TOL of one of the closed spans [a, b]."""
+    tol = DISTANCE_REL_TOL
+    r = np.asarray(r, dtype=float)
+    out = np.zeros(r.shape, dtype=bool)
+    for a, b in spans:
+        out |= (r >= a / (1.0 + tol)) & (r <= b / (1.0 - tol))
+    return out
+
+
+def phi_support(r: np.ndarray, p: LawParams) -> np.ndarray:
+    """Where phi(r) can be non-zero ([r0, a] and [A, R0], widened by DISTANCE_REL_TOL). r (E,) -> (E,) bool.
+
+    Elsewhere phi is exactly 0 for r and for anything within the tolerance of it, so the laws
+    give the same commands from a cheaper norm there (the simulator uses sqrt(dx^2 + dy^2)).
+    """
+    return _within_tol(r, ((p.r0, p.a), (p.A, p.R0)))
+
+
+def near_edge_thresholds(r: np.ndarray, p: LawParams) -> np.ndarray:
+    """Where r is within DISTANCE_REL_TOL of a threshold of the edge rule (eps1, R - eps2, R). r (E,) -> (E,) bool.
+
+    Elsewhere ``hysteresis_edges`` decides the same for r and for anything within the tolerance.
+    """
+    return _within_tol(r, tuple((t, t) for t in (p.eps1, p.R - p.eps2, p.R)))
 
 
 # --------------------------------------------------------------------------- neighbour graph
@@ -133,8 +173,10 @@ def hysteresis_edges(was_edge: np.ndarray, r: np.ndarray, initial: np.ndarray, p
     "(t)", READINGS): removed once r >= R.
     """
     R = p.R
+    later = (r < R - p.eps2) | (was_edge & (r < R))
+    if not np.any(initial):  # the common case once every robot's graph has started
+        return later
     rule1 = (r > p.eps1) & (r < R - p.eps2)
-    later = np.where(was_edge, r < R, r < R - p.eps2)
     return np.where(initial, rule1, later)
 
 
@@ -212,6 +254,7 @@ def speed_law(
     p: LawParams,
     *,
     repulsive_only: bool = False,
+    nb_offset: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Speed law u_i = -sum_j grad_{q_i}U . e(theta_i) - sum_j sigma1(v_i - v_j) (paper, eq. proto.1sdesign.speed).
 
@@ -219,12 +262,23 @@ def speed_law(
     v_nb (E,) the neighbour (or obstacle agent) at the other end. Returns (M,) the sum over each
     robot's edges (summed in edge order, so a robot and the simulator add the same terms in the
     same order when edges are sorted by neighbour id). With ``repulsive_only`` it is the obstacle
-    form (eq. obs.speed) over projection agents.
+    form (eq. obs.speed) over projection agents. ``nb_offset`` = (dx, dy, r), each (E,): the
+    offsets q_i - q_nb and their norms, if the caller has them (the simulator's neighbour search
+    has); q_nb is then not read. r must be np.hypot(dx, dy) where ``phi_support`` and within
+    DISTANCE_REL_TOL of it elsewhere: the commands are then exactly those from q_nb.
     """
     m = theta.shape[0]
-    grad = coordination_gradient(q[owner], q_nb, p, repulsive_only=repulsive_only)  # (E, 2)
-    along = grad[:, 0] * np.cos(theta[owner]) + grad[:, 1] * np.sin(theta[owner])  # (E,)
-    per_edge = -along - saturate(v[owner] - v_nb, p.L1, p.M1)
+    if nb_offset is None:
+        d = np.take(q, owner, axis=0) - q_nb  # take(axis=0): the same numbers as q[owner], much faster
+        nb_offset = (d[:, 0], d[:, 1], np.hypot(d[:, 0], d[:, 1]))
+    gx, gy = _gradient_xy(*nb_offset, p, repulsive_only)
+    # Trigonometry per robot or per edge, whichever is fewer: the same numbers either way.
+    th = theta if owner.size >= m else np.take(theta, owner)
+    cos, sin = np.cos(th), np.sin(th)
+    if owner.size >= m:
+        cos, sin = np.take(cos, owner), np.take(sin, owner)
+    along = gx * cos + gy * sin  # (E,)
+    per_edge = -along - saturate(np.take(v, owner) - v_nb, p.L1, p.M1)
     return np.bincount(owner, weights=per_edge, minlength=m)
 
 
@@ -268,7 +322,7 @@ def commands(
     w: np.ndarray,
     q: np.ndarray,
     owner: np.ndarray,
-    q_nb: np.ndarray,
+    q_nb: np.ndarray | None,
     theta_nb: np.ndarray,
     v_nb: np.ndarray,
     beta_owner: np.ndarray,
@@ -278,13 +332,15 @@ def commands(
     is_leader: np.ndarray,
     v_r: float,
     p: LawParams,
+    *,
+    nb_offset: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> Commands:
     """Both laws for M robots from their own states, their neighbours' edges and their sensed obstacle agents.
 
     Own state theta, v, w (M,), q (M, 2). Robot edges (E,): owner, q_nb (E, 2), theta_nb, v_nb —
-    only edges the hysteresis rule kept. Obstacle agents (B,): beta_owner and ``beta`` (only the
-    sensed ones). is_leader (M,) bool. The flock reference is theta_r + theta_r_rate t, passed as
-    its current value ``theta_r`` and rate.
+    only edges the hysteresis rule kept (``nb_offset``: see ``speed_law``). Obstacle agents (B,):
+    beta_owner and ``beta`` (only the sensed ones). is_leader (M,) bool. The flock reference is
+    theta_r + theta_r_rate t, passed as its current value ``theta_r`` and rate.
 
     While a robot senses obstacles (READINGS, Obstacles): the obstacle terms are added to its
     speed law; theta_r, theta_r' and theta_r'' in its heading law become the mean projection
@@ -292,7 +348,7 @@ def commands(
     kept. The leader uses the leader law instead of the speed law only while it senses nothing.
     """
     m = theta.shape[0]
-    u = speed_law(theta, v, q, owner, q_nb, v_nb, p)
+    u = speed_law(theta, v, q, owner, q_nb, v_nb, p, nb_offset=nb_offset)
     u_obs = speed_law(theta, v, q, beta_owner, beta.q, beta.v, p, repulsive_only=True)
     n_obs = np.bincount(beta_owner, minlength=m)
     sensing = n_obs > 0

@@ -8,9 +8,9 @@ import numpy as np
 def pairs_between(qa: np.ndarray, qb: np.ndarray, cutoff: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All (a, b) with ||qa[a] - qb[b]|| < cutoff, sorted by (a, b).
 
-    qa (Na, 2), qb (Nb, 2) -> ia (P,) int64, ib (P,) int64, r (P,). Cells of side ``cutoff``:
-    only the 3x3 block around each query point is searched. Same-index pairs are included
-    (callers that pass one set twice drop ``ia == ib``).
+    qa (Na, 2), qb (Nb, 2) -> ia (P,) int64, ib (P,) int64, r (P,) = np.hypot of qa[a] - qb[b].
+    Cells of side ``cutoff``: only the 3x3 block around each query point is searched. Same-index
+    pairs are included (callers that pass one set twice drop ``ia == ib``).
     """
     na, nb = qa.shape[0], qb.shape[0]
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
@@ -28,28 +28,33 @@ def pairs_between(qa: np.ndarray, qb: np.ndarray, cutoff: float) -> tuple[np.nda
     sorted_b = key_b[order]
     src_parts, dst_parts = [], []
     for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            want = key_a + dx * width + dy
-            start = np.searchsorted(sorted_b, want, "left")
-            count = np.searchsorted(sorted_b, want, "right") - start
-            total = int(count.sum())
-            if total == 0:
-                continue
-            src = np.repeat(np.arange(na, dtype=np.int64), count)
-            first = np.cumsum(count) - count  # where each query's run starts in the output
-            idx = np.arange(total, dtype=np.int64) - np.repeat(first - start, count)
-            src_parts.append(src)
-            dst_parts.append(order[idx])
+        # The three cells (cx + dx, cy - 1 .. cy + 1) are one contiguous run of keys.
+        base = key_a + dx * width
+        start = np.searchsorted(sorted_b, base - 1, "left")
+        count = np.searchsorted(sorted_b, base + 1, "right") - start
+        total = int(count.sum())
+        if total == 0:
+            continue
+        src = np.repeat(np.arange(na, dtype=np.int64), count)
+        first = np.cumsum(count) - count  # where each query's run starts in the output
+        idx = np.arange(total, dtype=np.int64) - np.repeat(first - start, count)
+        src_parts.append(src)
+        dst_parts.append(np.take(order, idx))
     if not src_parts:
         return empty
     ia = np.concatenate(src_parts)
     ib = np.concatenate(dst_parts)
-    d = qa[ia] - qb[ib]
-    r = np.hypot(d[:, 0], d[:, 1])
-    keep = r < cutoff
-    ia, ib, r = ia[keep], ib[keep], r[keep]
-    sort = np.lexsort((ib, ia))
-    return ia[sort], ib[sort], r[sort]
+    dx = np.take(qa[:, 0], ia) - np.take(qb[:, 0], ib)
+    dy = np.take(qa[:, 1], ia) - np.take(qb[:, 1], ib)
+    # Squared distances pre-filter cheaply; the margin is far above their rounding, so every
+    # pair with hypot < cutoff survives and the exact test below decides.
+    near = np.flatnonzero(dx * dx + dy * dy < cutoff * cutoff * (1.0 + 1e-9))
+    ia, ib = np.take(ia, near), np.take(ib, near)
+    r = np.hypot(np.take(dx, near), np.take(dy, near))
+    keep = np.flatnonzero(r < cutoff)
+    ia, ib, r = np.take(ia, keep), np.take(ib, keep), np.take(r, keep)
+    sort = np.argsort(ia * nb + ib)  # keys are unique: no stable sort needed
+    return np.take(ia, sort), np.take(ib, sort), np.take(r, sort)
 
 
 def pairs_within(q: np.ndarray, cutoff: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

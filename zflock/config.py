@@ -244,7 +244,10 @@ def with_overrides(scn: Scenario, *, seed: int | None = None, robots: int | None
             raise ScenarioError("--robots cannot change an explicit layout")
         if not 1 <= robots <= 1_000_000:
             raise ScenarioError(f"--robots {robots}: must be in [1, 1000000]")
-        scn = msgspec.structs.replace(scn, init=msgspec.structs.replace(scn.init, robots=robots))
+        try:
+            scn = msgspec.structs.replace(scn, init=msgspec.structs.replace(scn.init, robots=robots))
+        except ValueError as exc:  # __post_init__ checks, e.g. a leader id beyond the new count
+            raise ScenarioError(f"--robots {robots}: {exc}") from exc
     # Round-trip through the validator so overrides obey the same rules as files.
     return parse_scenario(to_toml(scn), "overrides")
 

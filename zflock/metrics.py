@@ -121,7 +121,8 @@ class GoalTracker:
         self.d_min = math.inf
         self.clearance = math.inf
         self.graph_ok = precondition.connected
-        self.prev_edges: np.ndarray | None = None
+        self.prev_edges: np.ndarray | None = None  # undirected edge keys of the last tick
+        self.graph_seen = False
         self.max_u = 0.0
         self.max_tau = 0.0
         self.max_ref_ddot = 0.0
@@ -150,8 +151,9 @@ class GoalTracker:
     ) -> None:
         """One tick: true state (N,) fields, computed commands u, tau (N,), directed edges src -> dst (E,).
 
-        ``edges_removed`` may tell that no edge disappeared since the last tick (adding edges
-        cannot disconnect a graph), sparing the connectivity check; None lets the tracker find out.
+        ``edges_removed`` may tell whether an edge disappeared since the last tick (adding edges
+        cannot disconnect a graph; True when unsure is fine), sparing the tracker its per-tick edge
+        bookkeeping and most connectivity checks; None lets the tracker find out itself.
         ``d_min`` may pass this tick's exact minimum pairwise distance if the caller has it.
         """
         p = self.p
@@ -163,7 +165,7 @@ class GoalTracker:
         self.last_t_s = t_s
 
         theta_r = p.theta_r + p.theta_r_rate * t_s
-        if np.any(np.abs(control.wrap_angle(state.theta - theta_r)) >= HEADING_TOL_RAD):
+        if _any_heading_off(state.theta - theta_r):
             self.heading_bad_until = next_t
             self.heading_ok_now = False
         else:
@@ -188,14 +190,17 @@ class GoalTracker:
                 self.contacts += 1
 
         if tick >= 1 and self.graph_ok:
-            keys = np.unique(np.minimum(src, dst) * n + np.maximum(src, dst))
+            first = not self.graph_seen
+            self.graph_seen = True
             if edges_removed is None:
+                keys = np.unique(np.minimum(src, dst) * n + np.maximum(src, dst))
                 removed = self.prev_edges is None or np.setdiff1d(self.prev_edges, keys, assume_unique=True).size > 0
+                self.prev_edges = keys
             else:
-                removed = edges_removed or self.prev_edges is None
-            if removed:
-                self.graph_ok = graph_connected(n, keys // n, keys % n)
-            self.prev_edges = keys
+                removed = edges_removed
+                self.prev_edges = None  # not kept while the caller vouches: a later unhinted tick checks fully
+            if removed or first:
+                self.graph_ok = graph_connected(n, src, dst)
 
         if u.size:
             self.max_u = max(self.max_u, float(np.max(np.abs(u))))
@@ -229,6 +234,23 @@ class GoalTracker:
             clips_tau=self.clips_tau,
             duration_s=_round_t(self.last_t_s + self.dt) if self.ticks else 0.0,
         )
+
+
+def _any_heading_off(dev: np.ndarray) -> bool:
+    """any(|wrap_angle(dev)| >= HEADING_TOL_RAD), deciding with a cheap remainder where it is clear.
+
+    The remainder and wrap_angle agree to ~1e-10 rad for |dev| < 1e6 rad; only headings within
+    1e-6 of the tolerance (or huge ones) pay for the exact complex-exponential wrap.
+    """
+    if dev.size == 0:
+        return False
+    if float(np.max(np.abs(dev))) > 1e6:
+        return bool(np.any(np.abs(control.wrap_angle(dev)) >= HEADING_TOL_RAD))
+    cheap = np.abs(np.remainder(dev + math.pi, 2.0 * math.pi) - math.pi)
+    if np.any(cheap >= HEADING_TOL_RAD + 1e-6):
+        return True
+    unsure = dev[cheap > HEADING_TOL_RAD - 1e-6]
+    return bool(np.any(np.abs(control.wrap_angle(unsure)) >= HEADING_TOL_RAD))
 
 
 def _round_t(t: float | None) -> float | None:

@@ -1,0 +1,97 @@
+"""Shared fixtures: a slow per-robot reference of the lockstep information model, and scenario helpers."""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import msgspec
+import numpy as np
+import pytest
+
+from zflock import protocol
+from zflock.agent import control
+from zflock.agent.brain import Brain, agents_to_messages
+from zflock.config import Scenario, Timing, load_scenario
+from zflock.world.layouts import initial_state
+from zflock.world.physics import apply_limits, rk4_step
+
+
+class Reference(NamedTuple):
+    states: np.ndarray  # (K, N, 5) x, y, theta, v, w at ticks 0..K-1
+    u: np.ndarray  # (K, N) computed (before limits)
+    tau: np.ndarray  # (K, N)
+    neighbours: list[list[list[int]]]  # [tick][robot] -> N_i ascending
+    obstacles: list[list[list[int]]]  # [tick][robot] -> sensed obstacle ids
+
+
+def run_brains(scn: Scenario, ticks: int) -> Reference:
+    """One ``Brain`` per robot fed through real protocol messages, world loop in plain Python.
+
+    Exactly ARCHITECTURE.md's information model: tick k uses the robot's own X_k, the agents of
+    X_k with the u applied over the last step, and every other robot's X_{k-1} state message.
+    """
+    p = scn.params
+    n = scn.robots
+    st = initial_state(scn)
+    brains = [Brain(i, scn) for i in range(n)]
+    centre = np.array([[o.x, o.y] for o in scn.obstacles], dtype=float).reshape(-1, 2)
+    radius = np.array([o.radius for o in scn.obstacles], dtype=float)
+    prev = None
+    u_app = np.zeros(n)
+    states, us, taus, nbs_all, obs_all = [], [], [], [], []
+    for k in range(ticks):
+        t_ns = round(k * scn.timing.dt * 1e9)
+        msgs_prev = (
+            []
+            if prev is None
+            else [
+                protocol.RobotState(run="r", tick=k - 1, t_ns=0, id=j, x=prev.x[j], y=prev.y[j], theta=prev.theta[j], v=prev.v[j], w=prev.w[j])
+                for j in range(n)
+            ]
+        )
+        u = np.zeros(n)
+        tau = np.zeros(n)
+        nbs, obs = [], []
+        for i in range(n):
+            od = protocol.Odometry(run="r", tick=k, t_ns=t_ns, id=i, x=st.x[i], y=st.y[i], theta=st.theta[i], v=st.v[i], w=st.w[i])
+            agents = []
+            if radius.size:
+                m = radius.size
+                b = control.project_on_circle(
+                    np.repeat([[st.x[i], st.y[i]]], m, 0), np.full(m, st.theta[i]), np.full(m, st.v[i]),
+                    np.full(m, st.w[i]), np.full(m, u_app[i]), centre, radius,
+                )
+                agents = [a for a, s in zip(agents_to_messages(b, np.arange(m)), b.distance < p.sensing_range) if s]
+            d = brains[i].decide(od, [s for s in msgs_prev if s.id != i], agents)
+            u[i], tau[i] = d.u, d.tau
+            nbs.append(d.neighbours)
+            obs.append(d.obstacles)
+        states.append(np.stack(st, axis=1))
+        us.append(u)
+        taus.append(tau)
+        nbs_all.append(nbs)
+        obs_all.append(obs)
+        c = apply_limits(u, tau, scn.limits.u_max, scn.limits.tau_max)
+        prev, u_app = st, c.u
+        st = rk4_step(st, c.u, c.tau, scn.timing.dt)
+    return Reference(np.array(states), np.array(us), np.array(taus), nbs_all, obs_all)
+
+
+@pytest.fixture
+def brain_reference() -> Callable[[Scenario, int], Reference]:
+    return run_brains
+
+
+def shortened(scn: Scenario, seconds: float) -> Scenario:
+    """``scn`` with its duration set to ``seconds`` (re-validated)."""
+    return msgspec.structs.replace(scn, timing=Timing(dt=scn.timing.dt, duration=seconds))
+
+
+@pytest.fixture
+def paper_free() -> Scenario:
+    return load_scenario("paper-free", seed=1)
+
+
+@pytest.fixture
+def paper_obstacle() -> Scenario:
+    return load_scenario("paper-obstacle", seed=1)

@@ -1,0 +1,165 @@
+"""Scenario files: refused with a message naming the key, round trips, layouts and CLI overrides."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from zflock import config
+from zflock.config import ExplicitLayout, load_scenario, parse_scenario, to_toml, with_overrides
+from zflock.errors import ScenarioError
+from zflock.world.layouts import circles_positions, initial_state
+
+
+@pytest.mark.parametrize(
+    "text, names",
+    [
+        ("foo = 1", ["foo"]),
+        ("[params]\nfoo = 1", ["foo", "$.params"]),
+        ("[timing]\nspeed = 2.0", ["speed", "$.timing"]),
+        ("[params]\nR0 = -1.0", ["$.params.R0", "> 0"]),
+        ("[params]\nU_M = 0.0", ["$.params.U_M"]),
+        ("[params]\nr0 = nan", ["$.params.r0"]),
+        ("[params]\ntheta_r = nan", ["theta_r", "NaN"]),
+        ("[params]\ntheta_r = inf", ["theta_r", "finite"]),
+        ("[params]\na = 7.0", ["params.a"]),
+        ("[params]\neps1 = 3.5", ["params.eps1"]),
+        ("[params]\neps2 = 9.0", ["params.eps2"]),
+        ("[params]\nL1 = 2.0\nM1 = 1.0", ["params.L1"]),
+        ("[timing]\ndt = 2.0", ["$.timing.dt"]),
+        ("[timing]\nduration = nan", ["$.timing.duration"]),
+        ("[[obstacles]]\nx = 1.0\ny = 1.0\nradius = 0.0", ["$.obstacles[0].radius"]),
+        ("[leader]\nid = 20", ["leader.id", "20"]),
+        ('[init]\nlayout = "hexagon"', ["$.init.layout", "hexagon"]),
+        ('[init]\nlayout = "circles"\nrobots = 0', ["$.init.robots"]),
+        ('[init]\nlayout = "random"\nlink = 2.0\nspacing = 3.0', ["link", "spacing", "$.init"]),
+        ('[init]\nlayout = "circles"\ntheta_range = [1.0, 0.0]', ["theta_range", "$.init"]),
+        ('[init]\nlayout = "explicit"\n[[init.robot]]\ny = 1.0', ["`x`", "$.init.robot[0]"]),
+        ('[init]\nlayout = "explicit"\n[[init.robot]]\nx = 0.0\ny = nan', ["y", "NaN"]),
+        ("[params\n", ["not valid TOML"]),
+    ],
+)
+def test_bad_scenarios_are_refused_naming_the_key(text, names):
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(text, "bad.toml")
+    msg = str(err.value)
+    assert msg.startswith("bad.toml"), f"{text!r}: message does not say which file: {msg}"
+    for name in names:
+        assert name in msg, f"{text!r}: {name!r} not in the message {msg!r}"
+
+
+@pytest.mark.parametrize("name", config.builtin_names())
+def test_builtins_round_trip_through_toml(name):
+    scn = load_scenario(name)
+    again = parse_scenario(to_toml(scn), "round trip")
+    assert again == scn, f"{name}: to_toml -> parse changed the scenario"
+
+
+def test_custom_scenario_round_trips_every_field():
+    text = """
+name = "custom \\"quoted\\""
+seed = 42
+[params]
+theta_r_rate = 0.05
+sensing_range = 2.5
+[limits]
+u_max = 2.0
+tau_max = inf
+[leader]
+id = 1
+v_r = 0.4
+[[obstacles]]
+x = 1.5
+y = -2.0
+radius = 0.75
+[[obstacles]]
+x = 10.0
+y = 3.0
+radius = 2.0
+[init]
+layout = "explicit"
+[[init.robot]]
+x = 0.0
+y = 0.0
+theta = 0.1
+[[init.robot]]
+x = 4.0
+y = 0.5
+v = 0.3
+w = -0.1
+"""
+    scn = parse_scenario(text)
+    assert parse_scenario(to_toml(scn)) == scn
+    assert math.isinf(scn.limits.tau_max) and scn.limits.u_max == 2.0
+    assert [o.radius for o in scn.obstacles] == [0.75, 2.0]
+
+
+def test_explicit_layout_is_the_initial_state():
+    scn = parse_scenario(
+        '[init]\nlayout = "explicit"\n[[init.robot]]\nx = 1.0\ny = 2.0\ntheta = 0.5\nv = 0.25\nw = -0.5\n'
+        "[[init.robot]]\nx = -3.0\ny = 4.0\n"
+    )
+    assert isinstance(scn.init, ExplicitLayout) and scn.robots == 2
+    st = initial_state(scn)
+    assert np.array_equal(np.stack(st, 1), [[1.0, 2.0, 0.5, 0.25, -0.5], [-3.0, 4.0, 0.0, 0.0, 0.0]])
+
+
+def test_circles_layout_is_the_papers():
+    scn = load_scenario("paper-free")
+    st = initial_state(scn)
+    x, y = circles_positions(15)
+    assert np.array_equal(st.x, x) and np.array_equal(st.y, y)
+    i = np.arange(1, 16)
+    gamma = np.where(i < 6, 4.0, 8.0)
+    assert np.allclose(np.hypot(x, y), gamma), "robots 1-5 on radius 4, the rest on radius 8"
+    lo, hi = scn.init.theta_range
+    assert np.all((st.theta >= lo) & (st.theta <= hi)) and np.all((st.v >= 0) & (st.v <= 1)) and np.all(st.w == 0)
+
+
+def test_seed_and_robots_overrides():
+    base = load_scenario("random")
+    a = initial_state(with_overrides(base, seed=1))
+    b = initial_state(with_overrides(base, seed=2))
+    assert not np.array_equal(a.x, b.x), "different seeds must give different random starts"
+    assert np.array_equal(a.x, initial_state(with_overrides(base, seed=1)).x), "the same seed, the same start"
+    bigger = load_scenario("random", robots=45, seed=3)
+    assert bigger.robots == 45 and bigger.seed == 3 and initial_state(bigger).x.size == 45
+    assert load_scenario("paper-free", robots=7).robots == 7
+
+
+@pytest.mark.parametrize(
+    "kwargs, needle",
+    [({"seed": -1}, "--seed"), ({"robots": 0}, "--robots"), ({"robots": 2_000_000}, "--robots")],
+)
+def test_bad_overrides_are_refused(kwargs, needle):
+    with pytest.raises(ScenarioError, match=needle):
+        load_scenario("random", **kwargs)
+
+
+def test_robots_override_refused_for_explicit_layout():
+    scn = parse_scenario('[init]\nlayout = "explicit"\n[[init.robot]]\nx = 0.0\ny = 0.0\n')
+    with pytest.raises(ScenarioError, match="explicit"):
+        with_overrides(scn, robots=3)
+
+
+def test_leader_must_remain_a_robot_after_robots_override():
+    with pytest.raises(ScenarioError, match="leader.id"):
+        with_overrides(parse_scenario("[leader]\nid = 5"), robots=3)
+
+
+def test_unknown_scenario_name_lists_the_builtins(tmp_path):
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(str(tmp_path / "missing.toml"))
+    for name in config.builtin_names():
+        assert name in str(err.value)
+
+
+def test_scenario_from_file(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text(to_toml(load_scenario("paper-obstacle")))
+    assert load_scenario(path) == load_scenario("paper-obstacle")
+    path.write_bytes(b"\xff\xfe not text")
+    with pytest.raises(ScenarioError, match=str(path)):
+        load_scenario(path)

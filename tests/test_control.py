@@ -1,0 +1,320 @@
+"""Properties of the pure laws in agent/control.py (hypothesis for the 'for all inputs' ones)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from zflock.agent import control
+from zflock.config import LawParams
+from zflock.world.physics import State, rk4_step
+
+P = LawParams()
+finite = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)
+limits = st.tuples(st.floats(0.01, 10.0), st.floats(0.0, 10.0)).map(lambda t: (t[0], t[0] + t[1]))  # (L, M), L <= M
+
+
+# --------------------------------------------------------------------------- saturation
+
+
+@given(lm=limits, s=st.lists(finite, min_size=1, max_size=50))
+def test_saturate_odd_bounded_identity_nondecreasing(lm, s):
+    L, M = lm
+    s = np.sort(np.array(s))
+    out = control.saturate(s, L, M)
+    assert np.array_equal(control.saturate(-s, L, M), -out), f"L={L} M={M}: not odd"
+    assert np.all(np.abs(out) <= M), f"L={L} M={M}: exceeds M: {out[np.abs(out) > M]}"
+    inside = np.abs(s) <= L
+    assert np.array_equal(out[inside], s[inside]), f"L={L} M={M}: not the identity on [-L, L]"
+    assert np.all(np.diff(out) >= 0), f"L={L} M={M}: decreasing somewhere on sorted {s}"
+
+
+@given(L=st.floats(0.01, 5.0), gap=st.floats(0.01, 5.0))
+def test_saturate_soft_tail_is_continuous_and_c1_at_L(L, gap):
+    M = L + gap
+    h = 1e-7 * max(1.0, L)
+    below, at, above = control.saturate(np.array([L - h, L, L + h]), L, M)
+    assert abs(above - at) <= 2 * h and abs(at - below) <= 2 * h, f"L={L} M={M}: jump at L"
+    slope = (above - at) / h
+    assert abs(slope - 1.0) < 1e-3, f"L={L} M={M}: slope {slope} just above L (C^1 needs 1)"
+    assert control.saturate(np.array([1e9]), L, M)[0] <= M
+
+
+# --------------------------------------------------------------------------- coordination function
+
+params_strategy = st.builds(
+    lambda r0, da, dA, dR, um: LawParams(r0=r0, a=r0 + da, A=r0 + da + dA, R0=r0 + da + dA + dR, U_M=um, eps1=r0, eps2=min(1.0, 0.5 * (dA + dR))),
+    st.floats(0.2, 2.0), st.floats(0.5, 3.0), st.floats(0.0, 3.0), st.floats(0.5, 3.0), st.floats(0.5, 50.0),
+)
+
+
+@settings(max_examples=30, deadline=None)
+@given(p=params_strategy)
+def test_coordination_meets_p1_to_p4_and_dead_zone(p):
+    r = np.linspace(0.0, p.R0 + 1.0, 4001)
+    U = control.coordination(r, p)
+    ulps = 1e-13 * p.U_M  # the quadrature's rounding, nothing more
+    assert np.all((U >= -ulps) & (U <= p.U_M + ulps)), f"{p}: P1 0 <= U <= U_M violated: {U.min()} .. {U.max()}"
+    h = 1e-6
+    assert abs(control.coordination(np.array([p.r0 + h]), p)[0] - p.U_M) < 1e-6 * p.U_M, f"{p}: P3 U(r0+) != U_M"
+    assert abs(control.coordination(np.array([p.R0 - h]), p)[0] - p.U_M) < 1e-6 * p.U_M, f"{p}: P4 U(R0-) != U_M"
+    dead = r[(r >= p.a) & (r <= p.A)]
+    assert np.all(control.coordination(dead, p) == 0.0), f"{p}: U != 0 on the dead zone [a, A]"
+    # P2: C^1 on [r0, R0]: U' = phi is continuous (no jump between neighbouring samples beyond its slope).
+    phi = control.phi(r, p)
+    assert np.max(np.abs(np.diff(phi))) < 0.05 * control.phi_max(p) + 1e-12, f"{p}: phi jumps"
+
+
+@settings(max_examples=30, deadline=None)
+@given(p=params_strategy, r=st.floats(0.0, 12.0))
+def test_phi_is_the_derivative_of_U(p, r):
+    h = 1e-5
+    assume(r > h)
+    fd = (control.coordination(np.array([r + h]), p)[0] - control.coordination(np.array([r - h]), p)[0]) / (2 * h)
+    ph = control.phi(np.array([r]), p)[0]
+    assert abs(fd - ph) < 1e-4 * (1 + control.phi_max(p)), f"{p} r={r}: dU/dr={fd} phi={ph}"
+
+
+def test_phi_signs_and_supports():
+    r = np.linspace(0, 10, 2001)
+    phi = control.phi(r, P)
+    assert np.all(phi[(r > P.r0) & (r < P.a)] < 0), "repulsive branch must be < 0 on (r0, a)"
+    assert np.all(phi[(r > P.A) & (r < P.R0)] > 0), "attractive branch must be > 0 on (A, R0)"
+    assert np.all(phi[(r <= P.r0) | ((r >= P.a) & (r <= P.A)) | (r >= P.R0)] == 0)
+    assert np.all(control.phi(r, P, repulsive_only=True)[r > P.a] == 0), "obstacles never attract"
+    assert control.phi_max(P) == pytest.approx(np.max(np.abs(phi)), rel=1e-4)
+
+
+@given(qi=hnp.arrays(float, (20, 2), elements=st.floats(-10, 10)), qj=hnp.arrays(float, (20, 2), elements=st.floats(-10, 10)))
+def test_gradient_antisymmetric_and_matches_phi(qi, qj):
+    g_ij = control.coordination_gradient(qi, qj, P)
+    g_ji = control.coordination_gradient(qj, qi, P)
+    assert np.array_equal(g_ij, -g_ji), "grad_{q_i} U(r_ij) must be -grad_{q_j} U(r_ij)"
+    d = qi - qj
+    r = np.hypot(d[:, 0], d[:, 1])
+    expect = np.where(r[:, None] > 0, control.phi(r, P)[:, None] * d / np.where(r > 0, r, 1)[:, None], 0.0)
+    assert np.allclose(g_ij, expect, rtol=1e-12, atol=0), "gradient != phi(r) (q_i - q_j) / r"
+
+
+@given(x=hnp.arrays(float, st.integers(0, 300), elements=st.floats(-3, 3)))
+def test_bump_kernel_equals_the_textbook_formula(x):
+    """The kernel evaluates exp only inside the bump: the numbers must be those of the plain formula."""
+    inside = np.abs(x) < 1.0
+    xs = np.where(inside, x, 0.0)
+    plain = np.where(inside, np.exp(-(xs**2) / (1.0 - xs**2)), 0.0)
+    assert np.array_equal(control._bump_kernel(x), plain)
+
+
+# --------------------------------------------------------------------------- edge rule
+
+
+@pytest.mark.parametrize(
+    "was, initial, r, expect",
+    [
+        # rule 1 (first tick of a robot's graph): eps1 < r < R - eps2, whatever was
+        (False, True, 0.5, False),
+        (False, True, 1.0, False),  # r = eps1 is not above eps1
+        (False, True, 1.5, True),
+        (True, True, 5.999, True),
+        (True, True, 6.0, False),  # r = R - eps2
+        (True, True, 7.0, False),  # rule 1 ignores the old graph
+        # rule 3: an absent edge is added below R - eps2
+        (False, False, 0.5, True),
+        (False, False, 5.999, True),
+        (False, False, 6.0, False),
+        (False, False, 7.5, False),
+        # rule 4: a present edge is kept while r < R; rule 2: removed at r >= R
+        (True, False, 0.5, True),
+        (True, False, 7.999, True),
+        (True, False, 8.0, False),
+        (True, False, 9.0, False),
+    ],
+)
+def test_hysteresis_every_case(was, initial, r, expect):
+    got = control.hysteresis_edges(np.array([was]), np.array([r]), np.array([initial]), P)[0]
+    assert got == expect, f"was={was} initial={initial} r={r}: got {got}"
+
+
+@given(
+    was=hnp.arrays(bool, 40), initial=hnp.arrays(bool, 40), r=hnp.arrays(float, 40, elements=st.floats(0, 10))
+)
+def test_hysteresis_vectorised_equals_rules(was, initial, r):
+    got = control.hysteresis_edges(was, r, initial, P)
+    rule1 = (r > P.eps1) & (r < P.R - P.eps2)
+    later = np.where(was, r < P.R, r < P.R - P.eps2)
+    assert np.array_equal(got, np.where(initial, rule1, later))
+    assert np.array_equal(control.hysteresis_edges(was, r, np.False_, P), later), "scalar 'not initial' path"
+
+
+@settings(max_examples=300)
+@given(r=st.floats(0.0, 12.0), rel=st.floats(-1.0, 1.0), was=st.booleans(), initial=st.booleans())
+def test_distance_tolerance_outside_the_sensitive_places(r, rel, was, initial):
+    """Outside phi_support phi is 0 for r and anything within the tolerance; away from the edge-rule
+    thresholds the rule decides the same: so the simulator may use a cheaper norm there."""
+    r2 = r * (1.0 + rel * control.DISTANCE_REL_TOL)
+    a, b = np.array([r]), np.array([r2])
+    if not control.phi_support(a, P)[0]:
+        assert control.phi(a, P)[0] == 0.0 and control.phi(b, P)[0] == 0.0, f"r={r} r2={r2}: phi non-zero outside the support"
+    if not control.near_edge_thresholds(a, P)[0]:
+        w, i = np.array([was]), np.array([initial])
+        assert control.hysteresis_edges(w, a, i, P)[0] == control.hysteresis_edges(w, b, i, P)[0], f"r={r} r2={r2}"
+
+
+def test_sensitive_places_cover_the_support_and_thresholds():
+    r = np.array([P.r0, 2.0, P.a, 4.5, P.A, 7.0, P.R0, 9.0, P.R - P.eps2, P.eps1, 0.5])
+    assert control.phi_support(r, P).tolist() == [True, True, True, False, True, True, True, False, True, True, False]
+    assert control.near_edge_thresholds(r, P).tolist() == [True, False, False, False, True, False, True, False, True, True, False]
+    assert not control.near_edge_thresholds(np.array([P.R * (1 + 1e-6)]), P)[0]
+
+
+# --------------------------------------------------------------------------- bounds of the laws
+
+state_f = st.floats(-20, 20)
+
+
+@st.composite
+def law_inputs(draw):
+    m = draw(st.integers(1, 6))
+    e = draw(st.integers(0, 15))
+    b = draw(st.integers(0, 4))
+    arr = lambda shape, el=state_f: draw(hnp.arrays(float, shape, elements=el))  # noqa: E731
+    owner = np.sort(draw(hnp.arrays(np.int64, e, elements=st.integers(0, m - 1))))
+    beta_owner = np.sort(draw(hnp.arrays(np.int64, b, elements=st.integers(0, m - 1))))
+    beta = control.ProjectionAgents(
+        arr((b, 2)), arr((b, 2)), arr(b), arr(b, st.floats(-3.2, 3.2)), arr(b), arr(b), arr(b, st.floats(0, 3))
+    )
+    leader = np.zeros(m, bool)
+    leader[draw(st.integers(0, m - 1))] = draw(st.booleans())
+    return dict(
+        theta=arr(m, st.floats(-3.2, 3.2)), v=arr(m), w=arr(m), q=arr((m, 2)), owner=owner, q_nb=arr((e, 2)),
+        theta_nb=arr(e, st.floats(-3.2, 3.2)), v_nb=arr(e), beta_owner=beta_owner, beta=beta,
+        theta_r=draw(st.floats(-3.2, 3.2)), theta_r_rate=draw(st.floats(-1, 1)), is_leader=leader,
+        v_r=draw(st.floats(-2, 2)), p=P,
+    )
+
+
+@settings(max_examples=300, deadline=None)
+@given(inp=law_inputs())
+def test_commands_within_the_paper_bounds(inp):
+    cmd = control.commands(**inp)
+    m = inp["theta"].size
+    n = np.bincount(inp["owner"], minlength=m)
+    n_obs = np.bincount(inp["beta_owner"], minlength=m)
+    bound_u = control.speed_bound(n, n_obs, P)
+    # The leader's own law, used while it senses nothing, is bounded by M1 alone.
+    bound_u = np.where(inp["is_leader"] & (n_obs == 0), np.maximum(bound_u, P.M1), bound_u)
+    assert np.all(np.abs(cmd.u) <= bound_u * (1 + 1e-12) + 1e-12), f"|u|={np.abs(cmd.u)} bound={bound_u} inputs={inp}"
+    theta = inp["theta"]
+    spread = np.abs(theta - cmd.theta_ref)
+    np.maximum.at(spread, inp["owner"], np.abs(theta[inp["owner"]] - inp["theta_nb"]))
+    ref_ddot = np.where(n_obs > 0, np.bincount(inp["beta_owner"], inp["beta"].theta_ddot, m) / np.maximum(n_obs, 1), 0.0)
+    bound_tau = control.heading_bound(ref_ddot, spread, P)
+    assert np.all(np.abs(cmd.tau) <= bound_tau * (1 + 1e-12) + 1e-12), f"|tau|={np.abs(cmd.tau)} bound={bound_tau} inputs={inp}"
+
+
+@settings(max_examples=100, deadline=None)
+@given(inp=law_inputs())
+def test_precomputed_offsets_give_identical_commands(inp):
+    """The simulator hands speed_law its own q_i - q_nb: the commands must be bit for bit the same."""
+    d = inp["q"][inp["owner"]] - inp["q_nb"]
+    offset = (d[:, 0].copy(), d[:, 1].copy(), np.hypot(d[:, 0], d[:, 1]))
+    a = control.commands(**inp)
+    b = control.commands(**{**inp, "q_nb": None}, nb_offset=offset)
+    assert np.array_equal(a.u, b.u) and np.array_equal(a.tau, b.tau), f"inputs={inp}"
+
+
+def test_speed_law_matches_per_edge_formula():
+    rng = np.random.default_rng(5)
+    m, e = 5, 30
+    theta, v, q = rng.uniform(-3, 3, m), rng.uniform(-1, 1, m), rng.uniform(-5, 5, (m, 2))
+    owner = np.sort(rng.integers(0, m, e))
+    q_nb, v_nb = rng.uniform(-5, 5, (e, 2)), rng.uniform(-1, 1, e)
+    got = control.speed_law(theta, v, q, owner, q_nb, v_nb, P)
+    grad = control.coordination_gradient(q[owner], q_nb, P)
+    per = -(grad[:, 0] * np.cos(theta[owner]) + grad[:, 1] * np.sin(theta[owner])) - control.saturate(v[owner] - v_nb, P.L1, P.M1)
+    expect = np.array([per[owner == i].sum() for i in range(m)])
+    assert np.allclose(got, expect, rtol=1e-12, atol=1e-12)
+
+
+def test_leader_law():
+    v = np.array([0.2, 0.0, 5.0, -3.0, 0.7])
+    u = control.leader_law(v, 0.2, P)
+    assert u[0] == 0.0, "no correction at v = v_r"
+    assert u[1] == pytest.approx(0.2) and u[4] == pytest.approx(-0.5), "linear inside [-L1, L1]"
+    assert u[2] == -P.M1 and u[3] == P.M1, "saturated at M1 far from v_r"
+
+
+def test_leader_uses_its_law_only_while_sensing_nothing():
+    z = np.zeros(0, np.int64)
+    one = dict(theta=np.array([0.3]), v=np.array([1.0]), w=np.zeros(1), q=np.zeros((1, 2)), owner=z, q_nb=np.zeros((0, 2)),
+               theta_nb=np.zeros(0), v_nb=np.zeros(0), theta_r=0.0, theta_r_rate=0.0, is_leader=np.array([True]), v_r=0.2, p=P)
+    free = control.commands(beta_owner=z, beta=control.empty_agents(), **one)
+    assert free.u[0] == pytest.approx(-0.8) and not free.sensing[0]
+    agent = control.project_on_circle(np.zeros((1, 2)), np.array([0.3]), np.ones(1), np.zeros(1), np.zeros(1), np.array([[2.5, 0.0]]), np.ones(1))
+    sensed = control.commands(beta_owner=np.zeros(1, np.int64), beta=agent, **one)
+    follower = control.speed_law(one["theta"], one["v"], one["q"], np.zeros(1, np.int64), agent.q, agent.v, P, repulsive_only=True)
+    assert sensed.sensing[0] and sensed.u[0] == follower[0], "while sensing, the leader follows the obstacle law"
+    assert sensed.theta_ref[0] == agent.theta[0], "theta_r becomes the mean projection heading"
+
+
+# --------------------------------------------------------------------------- projection agents
+
+
+@given(
+    q=hnp.arrays(float, (10, 2), elements=st.floats(-10, 10)),
+    theta=hnp.arrays(float, 10, elements=st.floats(-10, 10)),
+    v=hnp.arrays(float, 10, elements=st.floats(-3, 3)),
+    radius=st.floats(0.2, 3.0),
+)
+def test_projection_on_circle_and_velocity(q, theta, v, radius):
+    centre = np.array([[1.0, -2.0]]).repeat(10, 0)
+    dist = np.hypot(*(q - centre).T)
+    assume(np.all(dist > radius * 1.01))
+    b = control.project_on_circle(q, theta, v, np.zeros(10), np.zeros(10), centre, np.full(10, radius))
+    on = np.hypot(*(b.q - centre).T)
+    assert np.allclose(on, radius, rtol=1e-12), f"projection not on the circle: {on}"
+    assert np.allclose(b.distance, dist - radius, rtol=1e-12, atol=1e-12)
+    a = (q - centre) / dist[:, None]
+    e = np.stack([np.cos(theta), np.sin(theta)], 1)
+    pe = e - np.sum(e * a, 1)[:, None] * a
+    assert np.allclose(b.velocity, (radius / dist * v)[:, None] * pe, atol=1e-12), "velocity != mu P v e(theta)"
+    assert np.allclose(np.abs(b.v), np.hypot(*b.velocity.T), atol=1e-12), "|v_hat| != |velocity|"
+    bearing = np.arctan2(*(centre - q)[:, ::-1].T)
+    off = control.wrap_angle(b.theta - bearing)
+    assert np.allclose(np.abs(off), np.pi / 2, atol=1e-9), "heading is the bearing -+ pi/2"
+    assert np.all(np.abs(control.wrap_angle(b.theta - theta)) <= np.pi / 2 + 1e-9), "heading near the robot's"
+
+
+@pytest.mark.parametrize("u, w", [(0.0, 0.0), (0.3, 0.0), (-0.2, 0.4), (0.5, -0.7)])
+def test_projection_rates_match_finite_differences_along_a_trajectory(u, w):
+    """theta_dot, theta_ddot and the velocity equal the time derivatives of the bearing and of q_hat."""
+    centre, radius = np.array([[6.0, 2.0]]), np.array([1.0])
+    s = State(np.array([0.0]), np.array([0.0]), np.array([0.2]), np.array([0.8]), np.array([w]))
+    h = 1e-3
+    traj = [s]
+    for _ in range(600):
+        traj.append(rk4_step(traj[-1], np.array([u]), np.zeros(1), h))
+    q = np.array([[t.x[0], t.y[0]] for t in traj])
+    agents = [control.project_on_circle(q[k : k + 1], t.theta, t.v, t.w, np.array([u]), centre, radius) for k, t in enumerate(traj)]
+    bearing = np.unwrap(np.arctan2(centre[0, 1] - q[:, 1], centre[0, 0] - q[:, 0]))
+    qhat = np.array([a.q[0] for a in agents])
+    for k in range(100, 600, 50):
+        fd1 = (bearing[k + 1] - bearing[k - 1]) / (2 * h)
+        fd2 = (bearing[k + 1] - 2 * bearing[k] + bearing[k - 1]) / h**2
+        fdq = (qhat[k + 1] - qhat[k - 1]) / (2 * h)
+        a = agents[k]
+        assert a.theta_dot[0] == pytest.approx(fd1, abs=1e-5), f"u={u} w={w} k={k}: theta_dot"
+        assert a.theta_ddot[0] == pytest.approx(fd2, abs=1e-4), f"u={u} w={w} k={k}: theta_ddot"
+        assert np.allclose(a.velocity[0], fdq, atol=1e-5), f"u={u} w={w} k={k}: velocity {a.velocity[0]} vs {fdq}"
+
+
+def test_wrap_angle_range():
+    x = np.array([-7.0, -math.pi, 0.0, math.pi, 3 * math.pi + 0.1, 100.0])
+    w = control.wrap_angle(x)
+    assert np.all((w > -math.pi - 1e-12) & (w <= math.pi + 1e-12))
+    assert np.allclose(np.cos(w), np.cos(x)) and np.allclose(np.sin(w), np.sin(x))

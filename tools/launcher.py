@@ -1,0 +1,300 @@
+"""``zflock run [SCENARIO]``: a whole distributed run — router, recorder, world and N robot processes.
+
+Every node is its own OS process (``python -m zflock.tools.cli <node> ...``) in its own process
+group, with its log in ``<run folder>/logs/``; the run folder (fresh, under ``--out``, default
+``runs/``) also holds the effective ``scenario.toml`` and ``run.mcap``. Progress is shown in
+simulated seconds from the world's status. At the end — or on Ctrl-C/SIGTERM — the world is
+stopped first (it tells the robots and the recorder), then every process group gets SIGTERM and,
+after a bound, SIGKILL; children also die with the launcher (PR_SET_PDEATHSIG). Then the goals
+are printed from the recording by ``zflock.tools.analyze`` (``--json``: as ``zflock analyze --json``).
+
+``--connect ENDPOINT`` uses a router that is already running (e.g. ``zflock router -l
+tcp/0.0.0.0:7447`` on a machine the robots can reach) instead of starting one; with
+``--local-robots K`` only robots 0..K-1 start here and the world waits for the others, which
+other machines start with the printed ``zflock agent`` command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import os
+import re
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgspec
+import zenoh
+from tqdm import tqdm
+
+from zflock import keys, protocol
+from zflock.config import Scenario, Timing, load_scenario, parse_scenario, to_toml
+from zflock.errors import LaunchError, ProtocolError, ScenarioError
+from zflock.zenoh_cli import StopSignals, Stopped
+
+ROUTER_UP_S = 15.0  # the router must accept connections within this
+STOP_WORLD_S = 10.0  # the world announces the end and waits for the robots (bounded by its own linger)
+FINISH_S = 30.0  # the recorder drains and finishes the MCAP
+TERM_S = 5.0  # SIGTERM -> SIGKILL
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", nargs="?", default="paper-free", help="built-in name or TOML path (default paper-free)")
+    p.add_argument("--robots", type=int, metavar="N", help="number of robots (not for explicit layouts)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), help="timing mode (default: the scenario's, lockstep)")
+    p.add_argument("--seed", type=int, metavar="S", help="scenario seed")
+    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the scenario's)")
+    p.add_argument("--out", type=Path, default=Path("runs"), metavar="DIR", help="a fresh run folder is made under DIR (default runs/)")
+    p.add_argument("--json", action="store_true", help="print the goals as `zflock analyze --json` does")
+    p.add_argument("--connect", metavar="ENDPOINT", help="join this running router instead of starting one")
+    p.add_argument("--local-robots", type=int, metavar="K", help="start only robots 0..K-1 here (others join via --connect)")
+    p.add_argument(
+        "--drop-states", type=float, default=0.0, metavar="P",
+        help="fault injection: every robot drops each received state message with probability P (seeded)",
+    )
+
+
+def effective_scenario(args: argparse.Namespace) -> Scenario:
+    """The scenario with the command line's overrides, validated like a file."""
+    scn = load_scenario(args.scenario, seed=args.seed, robots=args.robots)
+    if args.mode is not None:
+        scn = msgspec.structs.replace(scn, runtime=msgspec.structs.replace(scn.runtime, mode=args.mode))
+    if args.duration is not None:
+        if not 0 < args.duration <= 1e6:
+            raise ScenarioError(f"--duration {args.duration}: must be in (0, 1e6] seconds")
+        scn = msgspec.structs.replace(scn, timing=Timing(dt=scn.timing.dt, duration=args.duration))
+    return parse_scenario(to_toml(scn), "command line")
+
+
+def new_run_id(scn: Scenario) -> str:
+    name = re.sub(r"[^A-Za-z0-9_.\-]", "-", scn.name)[:32] or "run"
+    return keys.check_run(f"{name}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _die_with_parent() -> None:
+    # Runs in the child between fork and exec: PR_SET_PDEATHSIG = 1. Children are all started
+    # before the launcher opens its Zenoh session, so no other thread exists at fork time.
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log: Path
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def signal(self, sig: int) -> None:
+        try:
+            os.killpg(self.proc.pid, sig)
+        except ProcessLookupError:
+            pass
+
+
+class Launch:
+    """The processes of one run and how they end."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.logs = folder / "logs"
+        self.logs.mkdir(parents=True)
+        self.children: list[Child] = []
+
+    def start(self, name: str, argv: list[str]) -> Child:
+        log = self.logs / f"{name}.log"
+        with open(log, "wb") as f:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "zflock.tools.cli", *argv],
+                stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
+                start_new_session=True,  # own process group: the terminal's Ctrl-C reaches only us
+                preexec_fn=_die_with_parent,
+            )
+        child = Child(name, proc, log)
+        self.children.append(child)
+        return child
+
+    def wait(self, children: list[Child], timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        for c in children:
+            try:
+                c.proc.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                return False
+        return True
+
+    def stop(self, children: list[Child]) -> None:
+        """SIGTERM each process group, SIGKILL what is left after TERM_S; reaps them all."""
+        for c in children:
+            if c.alive():
+                c.signal(signal.SIGTERM)
+        if not self.wait(children, TERM_S):
+            for c in children:
+                if c.alive():
+                    c.signal(signal.SIGKILL)
+            self.wait(children, TERM_S)
+        for c in children:
+            c.signal(signal.SIGKILL)  # anything the child itself left in its group
+
+    def tail(self, child: Child, lines: int = 5) -> str:
+        try:
+            return "\n".join(child.log.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+
+def start_router(launch: Launch) -> tuple[Child, str]:
+    for _ in range(3):  # a free port can be taken between asking and binding: try another
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        router = launch.start("router", ["router", "-l", endpoint])
+        port = int(endpoint.rsplit(":", 1)[1])
+        deadline = time.monotonic() + ROUTER_UP_S
+        while router.alive() and time.monotonic() < deadline:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                return router, endpoint
+            except OSError:
+                time.sleep(0.05)  # bounded poll for the listener
+        launch.stop([router])
+        launch.children.remove(router)
+    raise LaunchError(f"the router did not come up; see {router.log}:\n{launch.tail(router)}")
+
+
+def progress_loop(session: zenoh.Session, scn: Scenario, run: str, launch: Launch, world: Child, stop: StopSignals, show: bool) -> protocol.WorldStatus | None:
+    """Follow the world's status until it exits; a node that dies early ends the run."""
+    sub = session.declare_subscriber(keys.status(run), zenoh.handlers.FifoChannel(4096))
+    dec = protocol.decoder()
+    essential = [c for c in launch.children if c.name in ("router", "recorder")]
+    last: protocol.WorldStatus | None = None
+    bar = tqdm(total=scn.timing.duration, unit="sim s", disable=not show, file=sys.stderr, dynamic_ncols=True,
+               bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} sim s [{elapsed}<{remaining}, {rate_fmt}]{postfix}")
+    dead_robots: set[str] = set()
+
+    def drain() -> None:
+        nonlocal last
+        while (s := sub.try_recv()) is not None:
+            try:
+                msg = protocol.decode(dec, s.payload.to_bytes(), run=run)
+            except ProtocolError:
+                continue
+            if isinstance(msg, protocol.WorldStatus):
+                last = msg
+                bar.n = min(msg.t_ns * 1e-9, scn.timing.duration)
+                bar.set_postfix_str(f"{msg.state}, {len(msg.alive)}/{scn.robots} robots alive", refresh=False)
+                bar.refresh()
+
+    try:
+        while world.alive():
+            if stop.requested:
+                raise Stopped(stop.signum)
+            drain()
+            for c in essential:
+                if not c.alive():
+                    raise LaunchError(f"{c.name} exited with {c.proc.returncode} before the world finished; see {c.log}:\n{launch.tail(c)}")
+            ending = last is not None and last.state in ("done", "aborted")
+            for c in launch.children:
+                if c.name.startswith("robot") and not ending and not c.alive() and c.name not in dead_robots:
+                    dead_robots.add(c.name)
+                    tqdm.write(f"zflock run: {c.name} exited with {c.proc.returncode}; see {c.log}", file=sys.stderr)
+            time.sleep(0.05)  # the launcher only watches: a relaxed poll costs the robots nothing
+        drain()  # the world's last words
+    finally:
+        bar.close()
+    return last
+
+
+def run(args: argparse.Namespace) -> int:
+    scn = effective_scenario(args)
+    if args.local_robots is not None and not 0 <= args.local_robots <= scn.robots:
+        raise ScenarioError(f"--local-robots {args.local_robots}: must be in 0..{scn.robots}")
+    if not 0.0 <= args.drop_states < 1.0:
+        raise ScenarioError(f"--drop-states {args.drop_states}: must be in [0, 1)")
+    run_id = new_run_id(scn)
+    folder = args.out / run_id
+    try:
+        launch = Launch(folder)
+    except OSError as exc:
+        raise LaunchError(f"cannot make the run folder {folder}: {exc}") from exc
+    scenario_path = folder / "scenario.toml"
+    scenario_path.write_text(to_toml(scn))
+    mcap = folder / "run.mcap"
+    stop = StopSignals()
+    status: protocol.WorldStatus | None = None
+    interrupted = False
+    failure: str | None = None
+    try:
+        if args.connect:
+            endpoint = args.connect
+        else:
+            _router, endpoint = start_router(launch)
+        common = [str(scenario_path), "--run", run_id, "-e", endpoint]
+        recorder = launch.start("recorder", ["record", *common, "--out", str(mcap)])
+        local = scn.robots if args.local_robots is None else args.local_robots
+        drop = ["--drop-states", repr(args.drop_states)] if args.drop_states else []
+        robots = [launch.start(f"robot{i}", ["agent", *common, "--id", str(i), *drop]) for i in range(local)]
+        world = launch.start("world", ["world", *common])
+        print(f"zflock run: {run_id}: {scn.name}, {scn.robots} robots, {scn.runtime.mode}, {scn.timing.duration:g} s -> {folder}", file=sys.stderr)
+        if local < scn.robots:
+            print(f"zflock run: waiting for robots {local}..{scn.robots - 1}: start each with\n"
+                  f"  zflock agent {scenario_path} --run {run_id} -e {endpoint} --id I", file=sys.stderr)
+        conf = zenoh.Config()
+        for k, v in (("mode", '"client"'), ("connect/endpoints", f'["{endpoint}"]'), ("scouting/multicast/enabled", "false")):
+            conf.insert_json5(k, v)
+        with zenoh.open(conf) as session:
+            status = progress_loop(session, scn, run_id, launch, world, stop, sys.stderr.isatty())
+        if world.proc.returncode != 0:
+            failure = f"the world exited with {world.proc.returncode}; see {world.log}:\n{launch.tail(world)}"
+        if not launch.wait([recorder], FINISH_S):
+            failure = failure or f"the recorder did not finish within {FINISH_S:g} s; see {recorder.log}"
+        launch.wait(robots, TERM_S)
+    except Stopped:
+        interrupted = True
+        print("zflock run: interrupted; stopping the run", file=sys.stderr)
+        world = next((c for c in launch.children if c.name == "world"), None)
+        if world is not None and world.alive():
+            world.signal(signal.SIGTERM)  # the world tells robots and recorder: aborted
+            launch.wait([world], STOP_WORLD_S)
+        launch.wait([c for c in launch.children if c.name == "recorder"], FINISH_S)
+    except LaunchError as exc:
+        failure = str(exc)
+    finally:
+        others = [c for c in launch.children if c.name != "router"]
+        launch.stop(others)
+        launch.stop([c for c in launch.children if c.name == "router"])  # last: the others talk through it
+    if failure:
+        print(f"zflock run: error: {failure}", file=sys.stderr)
+    return report(mcap, args.json, status, interrupted, failure)
+
+
+def report(mcap: Path, as_json: bool, status: protocol.WorldStatus | None, interrupted: bool, failure: str | None) -> int:
+    from zflock.tools import analyze  # the analysis is only needed once the run is over
+
+    if not mcap.exists():
+        print(f"zflock run: no recording at {mcap}", file=sys.stderr)
+        return 1
+    try:
+        a = analyze.analyze(mcap)
+    except Exception as exc:  # noqa: BLE001 - a partial recording may not analyse; say so, keep the file
+        print(f"zflock run: cannot analyse {mcap}: {exc}", file=sys.stderr)
+        return 1
+    if as_json:
+        print(msgspec.json.encode(a.as_json()).decode())
+    else:
+        print(analyze.report(a))
+    print(f"zflock run: recording {mcap}", file=sys.stderr)
+    if interrupted:
+        return 130
+    return 1 if failure or status is None or status.state != "done" else 0

@@ -1,0 +1,34 @@
+"""``zflock router``: a Zenoh router, i.e. a Python session opened in router mode with a listen endpoint.
+
+No ``zenohd`` ships on PyPI; a router-mode session routes for every client and peer that
+connects to it. Runs until SIGTERM/SIGINT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+
+import zenoh
+
+from zflock.zenoh_cli import DEFAULT_ROUTER, StopSignals, add_zenoh_arguments, setup_logging, zenoh_config
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_zenoh_arguments(p, mode="router", listen=[DEFAULT_ROUTER], modes=("router",))
+
+
+def main(conf: zenoh.Config, stop: StopSignals) -> None:
+    log = setup_logging("router")
+    with zenoh.open(conf) as session:
+        log.info("router %s listening on %s", session.zid(), conf.get_json("listen/endpoints"))
+        idle = threading.Event()
+        while not stop.requested:
+            idle.wait(0.2)  # nothing to do but route: wake only to notice a stop
+    log.info("router stopped")
+
+
+def run(args: argparse.Namespace) -> int:
+    stop = StopSignals()
+    main(zenoh_config(args), stop)
+    return 0

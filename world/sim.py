@@ -1,0 +1,355 @@
+"""The whole flock in one process, vectorised over robots: what N ``Brain``s and the world do in lockstep.
+
+Each tick k models ARCHITECTURE.md's information model exactly:
+
+1. the true state X_k; each robot's projection agents from X_k and the u applied over the last
+   step (0 at k = 0), only those with ``distance < sensing_range``;
+2. each robot's command from its own X_k, its agents, and its neighbours' X_{k-1} (none at
+   k = 0): directed edges sorted by (owner, neighbour id), the hysteresis rule with a per-robot
+   ``started`` flag, then ``control.commands`` on the kept edges;
+3. ``physics.apply_limits`` and ``physics.rk4_step`` to X_{k+1}.
+
+The candidate pairs come from a Verlet list (cell-list search with cutoff R + skin, rebuilt
+only when the robots have moved far enough for a pair outside it to come within R), so a step
+costs O(N) and 10,000 robots are practical. With a ``Recorder`` every tick is written as the
+distributed runtime writes it (odom, beta, cmd, graph and status channels).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from zflock import keys, protocol
+from zflock.agent import control
+from zflock.agent.brain import agents_to_messages
+from zflock.config import LawParams, Scenario
+from zflock.errors import ScenarioError
+from zflock.metrics import GoalTracker, Goals, Precondition, check_precondition
+from zflock.recording import Recorder
+from zflock.world.layouts import initial_state
+from zflock.world.neighbours import pairs_between
+from zflock.world.physics import State, apply_limits, rk4_step
+
+# Verlet skin [m]: a list built with cutoff R + SKIN stays exact until robots have moved SKIN/2
+# (about 50 ticks at 1 m/s and dt = 0.01); larger skins mean more candidate pairs per tick.
+SKIN = 1.0
+# Rebuild a little early: distances carry rounding errors far below this share of the skin.
+_SKIN_USE = 0.999
+
+
+@dataclass(frozen=True)
+class SimResult:
+    goals: Goals
+    precondition: Precondition
+    final: State  # X_K: the state at t = duration, after the last tick's commands were applied
+    trajectory: np.ndarray | None  # (K, N, 5) x, y, theta, v, w at ticks 0..K-1 (keep_trajectory)
+    wall_s: float  # wall time of the tick loop
+    steps_per_s: float
+    rebuilds: int  # Verlet list rebuilds
+
+
+class _Candidates:
+    """Directed pairs (i, j), i != j, closer than R + skin at the last build, sorted by (i, j).
+
+    Valid for a tick while every robot's current and previous positions are within skin/2 of
+    where they were at the build: then a pair outside the list is >= R apart in both the
+    lockstep sense (q_i[k] vs q_j[k-1]) and at equal times.
+    """
+
+    def __init__(self, n: int, R: float, skin: float) -> None:
+        self.n = n
+        self.R = R
+        self.skin = skin
+        self.bx = self.by = None
+        self.i = self.j = self.key = np.zeros(0, np.int64)
+        # Unordered pairs (i < j) that can hold this tick's minimum distance, or None if the
+        # list cannot tell (the flock is spread wider than R everywhere).
+        self.close_i: np.ndarray | None = None
+        self.close_j: np.ndarray | None = None
+        self.close_r: np.ndarray | None = None  # their build distances, ascending
+        self.disp = 0.0  # max displacement of the current positions since the build
+        self.rebuilds = 0
+
+    def _max_disp(self, x: np.ndarray, y: np.ndarray) -> float:
+        return math.sqrt(float(np.max((x - self.bx) ** 2 + (y - self.by) ** 2))) if x.size else 0.0
+
+    def stale(self, x: np.ndarray, y: np.ndarray, xp: np.ndarray, yp: np.ndarray) -> bool:
+        """Must the list be rebuilt for current (x, y) and previous (xp, yp) positions?"""
+        if self.bx is None:
+            return True
+        self.disp = self._max_disp(x, y)
+        return 2.0 * max(self.disp, self._max_disp(xp, yp)) > _SKIN_USE * self.skin
+
+    def rebuild(self, x: np.ndarray, y: np.ndarray, xp: np.ndarray, yp: np.ndarray) -> None:
+        self.bx, self.by = x.copy(), y.copy()
+        self.disp = 0.0
+        # A robot that jumped further than the skin in one step needs a wider list at once.
+        self.skin = max(self.skin, 2.0 * self._max_disp(xp, yp) / _SKIN_USE)
+        q = np.stack([x, y], axis=1)
+        i, j, r = pairs_between(q, q, self.R + self.skin)
+        keep = i != j
+        self.i, self.j = i[keep], j[keep]
+        self.key = self.i * self.n + self.j
+        # Candidates for the minimum distance: unordered pairs by build distance. While the list
+        # is valid a pair's distance is within D = 2 * disp (< skin) of its build value, so pairs
+        # built more than 2 D above the closest one cannot be the closest, nor can pairs outside
+        # the list (>= R + skin at build) once the closest was built below R - skin.
+        lower = i < j
+        li, lj, lr = i[lower], j[lower], r[lower]
+        self.close_i = self.close_j = self.close_r = None
+        if lr.size and lr.min() < self.R - self.skin:
+            close = np.flatnonzero(lr <= lr.min() + 2.0 * self.skin)
+            close = close[np.argsort(lr[close])]
+            self.close_i, self.close_j, self.close_r = li[close], lj[close], lr[close]
+        self.rebuilds += 1
+
+    def close_pairs(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Unordered pairs (i, j) among which this tick's minimum distance lies, or None if unknown.
+
+        While the list is valid a distance is within 2 disp of its build value, so a pair built
+        more than 4 disp above the closest cannot be the closest now (the margin dwarfs rounding).
+        """
+        if self.close_i is None:
+            return None
+        m = np.searchsorted(self.close_r, self.close_r[0] + 4.0 * self.disp + 1e-9 * self.skin, "right")
+        return self.close_i[:m], self.close_j[:m]
+
+
+def _pair_min(x: np.ndarray, y: np.ndarray, pairs: tuple[np.ndarray, np.ndarray] | None) -> float | None:
+    """min over ``pairs`` of the distance, computed as ``neighbours.min_distance`` does (np.hypot of q_i - q_j)."""
+    if pairs is None:
+        return None
+    i, j = pairs
+    return float(np.min(np.hypot(np.take(x, i) - np.take(x, j), np.take(y, i) - np.take(y, j))))
+
+
+class _Graphs:
+    """The N robots' hysteresis graphs: the vectorised state of N ``Brain``s (edges, started)."""
+
+    def __init__(self, n: int, p: LawParams, skin: float) -> None:
+        self.p = p
+        self.n = n
+        self.started = np.zeros(n, dtype=bool)
+        self.cand = _Candidates(n, p.R, skin)
+        self.was = np.zeros(0, dtype=bool)  # aligned with the candidate list
+        self.all_started = False
+
+    def step(self, state: State, prev: State | None) -> tuple[np.ndarray, np.ndarray, tuple, bool]:
+        """Tick k's directed edges sorted by (src, dst): src, dst, their (dx, dy, r) offsets
+        q_src[k] - q_dst[k-1], and whether any edge of tick k-1 is gone."""
+        x, y = state.x, state.y
+        xp, yp = (x, y) if prev is None else (prev.x, prev.y)
+        c = self.cand
+        lost = 0
+        if c.stale(x, y, xp, yp):
+            old_key = c.key[self.was]
+            c.rebuild(x, y, xp, yp)
+            self.was = np.zeros(c.key.shape, dtype=bool)
+            if old_key.size and c.key.size:
+                pos = np.minimum(np.searchsorted(c.key, old_key), c.key.size - 1)
+                found = c.key[pos] == old_key
+                self.was[pos[found]] = True  # a pair that left the list is >= R apart: removed anyway
+                lost = int(old_key.size - np.count_nonzero(found))
+            else:
+                lost = int(old_key.size)
+        if prev is None:  # tick 0: nobody has heard from anybody yet
+            z = np.zeros(0)
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), (z, z, z), False
+        # Brain's (and speed_law's) arithmetic is q_i - q_j componentwise, then np.hypot -- which
+        # is slow (glibc's correctly rounded one), so it is taken only where the edge rule or the
+        # laws can tell it from the plain square root (control.near_edge_thresholds, phi_support).
+        dx = np.take(x, c.i) - np.take(xp, c.j)
+        dy = np.take(y, c.i) - np.take(yp, c.j)
+        r = np.sqrt(dx * dx + dy * dy)
+        _exact(r, dx, dy, control.near_edge_thresholds(r, self.p))
+        if self.all_started:
+            present = control.hysteresis_edges(self.was, r, np.False_, self.p)
+        else:
+            present = control.hysteresis_edges(self.was, r, ~np.take(self.started, c.i), self.p)
+            self.started[c.i[r < self.p.R]] = True
+            self.all_started = bool(self.started.all())
+        removed = lost > 0 or bool(np.any(self.was & ~present))
+        self.was = present
+        e = np.flatnonzero(present)
+        dx, dy, r = np.take(dx, e), np.take(dy, e), np.take(r, e)
+        _exact(r, dx, dy, control.phi_support(r, self.p))
+        return np.take(c.i, e), np.take(c.j, e), (dx, dy, r), removed
+
+
+def _exact(r: np.ndarray, dx: np.ndarray, dy: np.ndarray, where: np.ndarray) -> None:
+    """r[where] = np.hypot(dx, dy)[where], in place, paying for hypot only there."""
+    idx = np.flatnonzero(where)
+    r[idx] = np.hypot(np.take(dx, idx), np.take(dy, idx))
+
+
+class _Obstacles:
+    def __init__(self, scn: Scenario) -> None:
+        self.centre = np.array([[o.x, o.y] for o in scn.obstacles], dtype=float).reshape(-1, 2)
+        self.radius = np.array([o.radius for o in scn.obstacles], dtype=float)
+        self.sensing_range = scn.params.sensing_range
+
+    def agents(self, state: State, q: np.ndarray, u_applied: np.ndarray) -> tuple[np.ndarray, np.ndarray, control.ProjectionAgents]:
+        """Sensed agents sorted by (robot, obstacle): owner (B,), obstacle ids (B,), agents."""
+        k = self.radius.size
+        if k == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), control.empty_agents()
+        n = state.x.size
+        owner = np.repeat(np.arange(n, dtype=np.int64), k)
+        obs = np.tile(np.arange(k, dtype=np.int64), n)
+        beta = control.project_on_circle(
+            q[owner], state.theta[owner], state.v[owner], state.w[owner], u_applied[owner],
+            self.centre[obs], self.radius[obs],
+        )
+        sensed = beta.distance < self.sensing_range
+        return owner[sensed], obs[sensed], control.ProjectionAgents(*(f[sensed] for f in beta))
+
+
+class _TickWriter:
+    """Writes one tick as the distributed runtime does: beta before odom, then cmd, then graph."""
+
+    def __init__(self, rec: Recorder, run: str, n: int, ticks: int) -> None:
+        self.rec = rec
+        self.run = run
+        self.n = n
+        self.ticks = ticks
+        self.odom = [keys.odom(run, i) for i in range(n)]
+        self.beta = [keys.beta(run, i) for i in range(n)]
+        self.cmd = [keys.cmd(run, i) for i in range(n)]
+        self.graph = keys.graph(run)
+        self.status_key = keys.status(run)
+
+    def status(self, state: str, tick: int, t_ns: int) -> None:
+        msg = protocol.WorldStatus(
+            run=self.run, tick=tick, t_ns=t_ns, state=state, ticks=self.ticks, alive=list(range(self.n)), wall_ns=time.time_ns()
+        )
+        self.rec.write(self.status_key, msg)
+
+    def tick(self, k, t_ns, state, u_app, tau_app, clip_u, clip_tau, b_owner, b_obs, beta, cmd, src, dst) -> None:
+        n, run, rec = self.n, self.run, self.rec
+        b_bounds = np.searchsorted(b_owner, np.arange(n + 1)).tolist()
+        if b_owner.size:
+            msgs = agents_to_messages(beta, b_obs)
+            for i in np.unique(b_owner).tolist():
+                agents = msgs[b_bounds[i] : b_bounds[i + 1]]
+                rec.write(self.beta[i], protocol.ProjectionAgents(run=run, tick=k, t_ns=t_ns, id=i, agents=agents))
+        x, y, th, v, w = (a.tolist() for a in state)
+        ua, ta, cu, ct = u_app.tolist(), tau_app.tolist(), clip_u.tolist(), clip_tau.tolist()
+        for i in range(n):
+            rec.write(
+                self.odom[i],
+                protocol.Odometry(
+                    run=run, tick=k, t_ns=t_ns, id=i, x=x[i], y=y[i], theta=th[i], v=v[i], w=w[i],
+                    u=ua[i], tau=ta[i], u_clipped=cu[i], tau_clipped=ct[i], beta_count=b_bounds[i + 1] - b_bounds[i],
+                ),
+            )
+        src_l, dst_l, obs_l = src.tolist(), dst.tolist(), b_obs.tolist()
+        e_bounds = np.searchsorted(src, np.arange(n + 1)).tolist()
+        u, tau, ref = cmd.u.tolist(), cmd.tau.tolist(), cmd.theta_ref.tolist()
+        for i in range(n):
+            nbs = dst_l[e_bounds[i] : e_bounds[i + 1]]
+            rec.write(
+                self.cmd[i],
+                protocol.Command(
+                    run=run, tick=k, t_ns=t_ns, id=i, u=u[i], tau=tau[i], neighbours=nbs,
+                    neighbour_ticks=[k - 1] * len(nbs), obstacles=obs_l[b_bounds[i] : b_bounds[i + 1]],
+                    theta_ref=ref[i], seq=k,
+                ),
+            )
+        rec.write(self.graph, protocol.Graph(run=run, tick=k, t_ns=t_ns, src=src_l, dst=dst_l))
+
+
+def simulate(
+    scn: Scenario,
+    *,
+    recorder: Recorder | None = None,
+    run: str = "sim",
+    progress: bool = False,
+    keep_trajectory: bool = False,
+) -> SimResult:
+    """Run ``scn`` for ``scn.ticks`` ticks; goals, precondition, final state, optional trajectory."""
+    p = scn.params
+    n, ticks, dt = scn.robots, scn.ticks, scn.timing.dt
+    keys.check_run(run)
+    if ticks < 1:
+        raise ScenarioError(f"{scn.name}: duration {scn.timing.duration} s is shorter than one tick of {dt} s")
+    state = initial_state(scn)
+    pre = check_precondition(scn, state)
+    for w in pre.warnings:
+        print(f"zflock sim: warning: {w}", file=sys.stderr)
+    tracker = GoalTracker(scn, pre)
+    graphs = _Graphs(n, p, SKIN)
+    obstacles = _Obstacles(scn)
+    is_leader = np.zeros(n, dtype=bool)
+    if scn.leader is not None:
+        is_leader[scn.leader.id] = True
+    v_r = scn.leader.v_r if scn.leader is not None else 0.0
+    writer = _TickWriter(recorder, run, n, ticks) if recorder is not None else None
+    traj = np.empty((ticks, n, 5)) if keep_trajectory else None
+
+    u_app = np.zeros(n)  # applied over the last step (after limits); 0 before the first
+    tau_app = np.zeros(n)
+    clip_u = np.zeros(n, dtype=bool)
+    clip_tau = np.zeros(n, dtype=bool)
+    prev: State | None = None
+    if writer:
+        writer.status("running", 0, 0)
+    t0 = time.perf_counter()
+    for k in tqdm(range(ticks), disable=not progress, unit="tick", file=sys.stderr, dynamic_ncols=True):
+        t_ns = round(k * dt * 1e9)
+        t = t_ns * 1e-9
+        q = state.q
+        b_owner, b_obs, beta = obstacles.agents(state, q, u_app)
+        src, dst, offset, removed = graphs.step(state, prev)
+        nb = prev if prev is not None else state  # unused at k = 0 (no edges)
+        cmd = control.commands(
+            theta=state.theta,
+            v=state.v,
+            w=state.w,
+            q=q,
+            owner=src,
+            q_nb=None,  # nb_offset carries q - q_nb
+            theta_nb=np.take(nb.theta, dst),
+            v_nb=np.take(nb.v, dst),
+            beta_owner=b_owner,
+            beta=beta,
+            theta_r=p.theta_r + p.theta_r_rate * t,
+            theta_r_rate=p.theta_r_rate,
+            is_leader=is_leader,
+            v_r=v_r,
+            p=p,
+            nb_offset=offset,
+        )
+        tracker.update(
+            k, t_ns, state, cmd.u, cmd.tau, src, dst,
+            beta_theta_ddot=beta.theta_ddot,
+            clipped_u=int(np.count_nonzero(clip_u)),
+            clipped_tau=int(np.count_nonzero(clip_tau)),
+            edges_removed=removed,
+            d_min=_pair_min(state.x, state.y, graphs.cand.close_pairs()),
+        )
+        if writer:
+            writer.tick(k, t_ns, state, u_app, tau_app, clip_u, clip_tau, b_owner, b_obs, beta, cmd, src, dst)
+        if traj is not None:
+            traj[k] = np.stack(state, axis=1)
+        c = apply_limits(cmd.u, cmd.tau, scn.limits.u_max, scn.limits.tau_max)
+        prev = state
+        state = rk4_step(state, c.u, c.tau, dt)
+        u_app, tau_app, clip_u, clip_tau = c
+    wall = time.perf_counter() - t0
+    if writer:
+        writer.status("done", ticks, round(ticks * dt * 1e9))
+    return SimResult(
+        goals=tracker.result(),
+        precondition=pre,
+        final=state,
+        trajectory=traj,
+        wall_s=wall,
+        steps_per_s=ticks / wall if wall > 0 else math.inf,
+        rebuilds=graphs.cand.rebuilds,
+    )
