@@ -119,14 +119,9 @@ def coordination(r: np.ndarray, p: LawParams) -> np.ndarray:
 def coordination_gradient(q_i: np.ndarray, q_j: np.ndarray, p: LawParams, *, repulsive_only: bool = False) -> np.ndarray:
     """grad_{q_i} U(||q_i - q_j||) = phi(r) (q_i - q_j)/r; zero at r = 0. q_i, q_j: (E, 2) -> (E, 2)."""
     d = q_i - q_j  # (E, 2)
-    gx, gy = _gradient_xy(d[:, 0], d[:, 1], np.hypot(d[:, 0], d[:, 1]), p, repulsive_only)
-    return np.stack([gx, gy], axis=1)
-
-
-def _gradient_xy(dx: np.ndarray, dy: np.ndarray, r: np.ndarray, p: LawParams, repulsive_only: bool) -> tuple[np.ndarray, np.ndarray]:
-    """The gradient's components from the offsets q_i - q_j = (dx, dy) (E,) and their norms r (E,)."""
+    r = np.hypot(d[:, 0], d[:, 1])  # (E,)
     scale = np.divide(phi(r, p, repulsive_only=repulsive_only), r, out=np.zeros_like(r), where=r > 0)
-    return dx * scale, dy * scale
+    return d * scale[:, None]
 
 
 # Distances are needed exactly (as np.hypot gives them) only near the places below; elsewhere any
@@ -271,14 +266,24 @@ def speed_law(
     if nb_offset is None:
         d = np.take(q, owner, axis=0) - q_nb  # take(axis=0): the same numbers as q[owner], much faster
         nb_offset = (d[:, 0], d[:, 1], np.hypot(d[:, 0], d[:, 1]))
-    gx, gy = _gradient_xy(*nb_offset, p, repulsive_only)
-    # Trigonometry per robot or per edge, whichever is fewer: the same numbers either way.
-    th = theta if owner.size >= m else np.take(theta, owner)
-    cos, sin = np.cos(th), np.sin(th)
-    if owner.size >= m:
-        cos, sin = np.take(cos, owner), np.take(sin, owner)
-    along = gx * cos + gy * sin  # (E,)
-    per_edge = -along - saturate(np.take(v, owner) - v_nb, p.L1, p.M1)
+    dx, dy, r = nb_offset
+    per_edge = -saturate(np.take(v, owner) - v_nb, p.L1, p.M1)
+    # Where phi = 0 the gradient term is exactly +-0 and the edge adds -sigma1 alone, so it is
+    # computed on the live edges only (the dead zone holds most of them): the sums are the same.
+    ph = phi(r, p, repulsive_only=repulsive_only)
+    live = np.flatnonzero(ph)
+    if live.size:
+        lo = np.take(owner, live)
+        scale = np.take(ph, live) / np.take(r, live)  # phi != 0 only at r > r0 > 0
+        gx, gy = np.take(dx, live) * scale, np.take(dy, live) * scale
+        # Trigonometry per robot or per edge, whichever is fewer: the same numbers either way.
+        if live.size >= m:
+            cos, sin = np.take(np.cos(theta), lo), np.take(np.sin(theta), lo)
+        else:
+            th = np.take(theta, lo)
+            cos, sin = np.cos(th), np.sin(th)
+        along = gx * cos + gy * sin
+        per_edge[live] = -along + per_edge[live]  # = -along - sigma1, as in the law
     return np.bincount(owner, weights=per_edge, minlength=m)
 
 

@@ -39,7 +39,7 @@ from zflock.agent.brain import Brain
 from zflock.config import Scenario, load_scenario
 from zflock.errors import ProtocolError, ScenarioError
 from zflock.world.layouts import initial_state
-from zflock.zenoh_cli import DEFAULT_ROUTER, Drops, StopSignals, Stopped, Waker, add_zenoh_arguments, run_id, setup_logging, zenoh_config
+from zflock.zenoh_cli import DEFAULT_ROUTER, Drops, StopSignals, Stopped, Waker, add_zenoh_arguments, open_session, run_id, setup_logging, zenoh_config
 
 STATE_WAIT_S = 1.0  # lockstep: longest wait for an expected neighbour state (a dead one never comes)
 HEALTH_EVERY_S = 1.0
@@ -388,7 +388,7 @@ def main(conf: zenoh.Config, args: argparse.Namespace, stop: StopSignals) -> int
         raise ScenarioError(f"--id {args.id}: the scenario has robots 0..{scn.robots - 1}")
     log = setup_logging(f"robot{args.id}")
     drops = Drops(log)
-    with zenoh.open(conf) as session:
+    with open_session(conf) as session:
         robot = Robot(session, scn, args.id, args.run, drops, log, args.drop_states)
         log.info("robot %d of run %s (%s), %d cells", args.id, args.run, scn.runtime.mode, len(robot.cells))
         try:

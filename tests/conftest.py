@@ -1,17 +1,16 @@
-"""Shared fixtures: a slow per-robot reference of the lockstep information model, and scenario helpers."""
+"""Shared fixtures: a slow per-robot reference of the lockstep information model."""
 
 from __future__ import annotations
 
 from typing import Callable, NamedTuple
 
-import msgspec
 import numpy as np
 import pytest
 
 from zflock import protocol
 from zflock.agent import control
 from zflock.agent.brain import Brain, agents_to_messages
-from zflock.config import Scenario, Timing, load_scenario
+from zflock.config import Scenario
 from zflock.world.layouts import initial_state
 from zflock.world.physics import apply_limits, rk4_step
 
@@ -80,18 +79,3 @@ def run_brains(scn: Scenario, ticks: int) -> Reference:
 @pytest.fixture
 def brain_reference() -> Callable[[Scenario, int], Reference]:
     return run_brains
-
-
-def shortened(scn: Scenario, seconds: float) -> Scenario:
-    """``scn`` with its duration set to ``seconds`` (re-validated)."""
-    return msgspec.structs.replace(scn, timing=Timing(dt=scn.timing.dt, duration=seconds))
-
-
-@pytest.fixture
-def paper_free() -> Scenario:
-    return load_scenario("paper-free", seed=1)
-
-
-@pytest.fixture
-def paper_obstacle() -> Scenario:
-    return load_scenario("paper-obstacle", seed=1)

@@ -18,15 +18,15 @@ import msgspec
 import numpy as np
 import pytest
 from PIL import Image
+
+from zflock import keys, protocol, recording
 from zflock.agent.brain import Brain
+from zflock.config import Limits, Timing, load_scenario
+from zflock.metrics import GoalTracker, check_precondition
 from zflock.tools import analyze
 from zflock.world.layouts import initial_state
 from zflock.world.physics import State, apply_limits, rk4_step
 from zflock.world.sim import simulate
-
-from zflock import keys, protocol, recording
-from zflock.config import Limits, Timing, load_scenario
-from zflock.metrics import GoalTracker, check_precondition
 
 
 def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:

@@ -228,17 +228,18 @@ def test_precomputed_offsets_give_identical_commands(inp):
     assert np.array_equal(a.u, b.u) and np.array_equal(a.tau, b.tau), f"inputs={inp}"
 
 
-def test_speed_law_matches_per_edge_formula():
-    rng = np.random.default_rng(5)
-    m, e = 5, 30
-    theta, v, q = rng.uniform(-3, 3, m), rng.uniform(-1, 1, m), rng.uniform(-5, 5, (m, 2))
-    owner = np.sort(rng.integers(0, m, e))
-    q_nb, v_nb = rng.uniform(-5, 5, (e, 2)), rng.uniform(-1, 1, e)
-    got = control.speed_law(theta, v, q, owner, q_nb, v_nb, P)
-    grad = control.coordination_gradient(q[owner], q_nb, P)
-    per = -(grad[:, 0] * np.cos(theta[owner]) + grad[:, 1] * np.sin(theta[owner])) - control.saturate(v[owner] - v_nb, P.L1, P.M1)
-    expect = np.array([per[owner == i].sum() for i in range(m)])
-    assert np.allclose(got, expect, rtol=1e-12, atol=1e-12)
+@settings(max_examples=200, deadline=None)
+@given(inp=law_inputs(), repulsive=st.booleans())
+def test_speed_law_equals_the_textbook_form_bit_for_bit(inp, repulsive):
+    """speed_law skips dead-zone gradients and takes trig per robot: the sums must not change a bit."""
+    theta, v, q, owner, q_nb, v_nb = (inp[k] for k in ("theta", "v", "q", "owner", "q_nb", "v_nb"))
+    q_nb = np.where(np.arange(len(owner))[:, None] % 3 == 0, q[owner], q_nb)  # some edges at r = 0
+    got = control.speed_law(theta, v, q, owner, q_nb, v_nb, P, repulsive_only=repulsive)
+    grad = control.coordination_gradient(q[owner], q_nb, P, repulsive_only=repulsive)
+    along = grad[:, 0] * np.cos(theta[owner]) + grad[:, 1] * np.sin(theta[owner])
+    per_edge = -along - control.saturate(v[owner] - v_nb, P.L1, P.M1)
+    expect = np.bincount(owner, weights=per_edge, minlength=theta.size)
+    assert np.array_equal(got, expect), f"got {got} expected {expect} for {inp}"
 
 
 def test_leader_law():

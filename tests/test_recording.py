@@ -21,11 +21,12 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
-from zflock.world.sim import simulate
 
 from zflock import keys, protocol, recording
 from zflock.config import Obstacle, Timing, load_scenario
 from zflock.errors import RecordingError
+from zflock.world.sim import simulate
+
 
 RUN = "rec"
 
@@ -142,7 +143,7 @@ def test_scene_update_is_exactly_the_foxglove_layout_and_shows_the_flock(sim_fil
             assert (a["pose"]["position"]["x"], a["pose"]["position"]["y"]) == (x, y), f"tick {k} robot {i}"
             assert math.isclose(math.atan2(2 * q["w"] * q["z"], 1 - 2 * q["z"] ** 2), math.remainder(th, 2 * math.pi), abs_tol=1e-9), f"tick {k} robot {i}"
         g = graphs[k]
-        undirected = {(min(s, d), max(s, d)) for s, d in zip(g.src, g.dst)}
+        undirected = {(min(s, d), max(s, d)) for s, d in zip(g.src, g.dst, strict=True)}
         (line,) = ents["edges"]["lines"]
         assert line["type"] == 2 and len(line["points"]) == 2 * len(undirected), f"tick {k}: {len(line['points'])} points, {len(undirected)} edges"
         (cyl,) = ents["obstacles"]["cylinders"]

@@ -84,6 +84,11 @@ def record(scn, tmp_path: Path, run: str = "t", **kw) -> tuple[sim.SimResult, Pa
     return res, path
 
 
+def lasting(scn, seconds: float, **timing):
+    """``scn`` with another duration (and optionally dt)."""
+    return msgspec.structs.replace(scn, timing=msgspec.structs.replace(scn.timing, duration=seconds, **timing))
+
+
 def by_tick(msgs):
     table: dict[int, dict[int, protocol.Message]] = defaultdict(dict)
     for m in msgs:
@@ -154,7 +159,7 @@ def test_goal_hints_equal_an_unhinted_tracker_fed_from_the_recording(toml, tmp_p
     """edges_removed / d_min shortcuts must give exactly what the tracker finds by itself."""
     if toml is None:
         scn = load_scenario("random", robots=120, seed=2)
-        scn = msgspec.structs.replace(scn, timing=msgspec.structs.replace(scn.timing, duration=4.0))
+        scn = lasting(scn, 4.0)
     else:
         scn = parse_scenario(toml)
     res, path = record(scn, tmp_path)
@@ -179,8 +184,8 @@ def test_goal_hints_equal_an_unhinted_tracker_fed_from_the_recording(toml, tmp_p
 
 def test_final_state_is_the_state_at_the_end():
     scn = load_scenario("paper-obstacle", seed=2)
-    short = msgspec.structs.replace(scn, timing=msgspec.structs.replace(scn.timing, duration=1.0))
-    longer = msgspec.structs.replace(scn, timing=msgspec.structs.replace(scn.timing, duration=1.02))
+    short = lasting(scn, 1.0)
+    longer = lasting(scn, 1.02)
     a = sim.simulate(short, keep_trajectory=True)
     b = sim.simulate(longer, keep_trajectory=True)
     assert a.trajectory.shape == (100, 15, 5) and b.trajectory.shape == (102, 15, 5)
@@ -189,7 +194,7 @@ def test_final_state_is_the_state_at_the_end():
 
 
 def test_zero_ticks_is_refused():
-    scn = msgspec.structs.replace(load_scenario("paper-free"), timing=msgspec.structs.replace(load_scenario("paper-free").timing, duration=0.004))
+    scn = lasting(load_scenario("paper-free"), 0.004)
     with pytest.raises(ScenarioError, match="shorter than one tick"):
         sim.simulate(scn)
 
@@ -232,7 +237,7 @@ def test_paper_studies_reach_every_goal_for_several_seeds(name, seed):
 
 def test_random_start_violating_the_precondition_is_flagged(capsys):
     scn = load_scenario("random", robots=120, seed=0)
-    scn = msgspec.structs.replace(scn, timing=msgspec.structs.replace(scn.timing, duration=0.05))
+    scn = lasting(scn, 0.05)
     res = sim.simulate(scn)
     assert not res.precondition.ok and not res.goals.precondition_ok, f"V1(0) = {res.precondition.v1_0}"
     assert res.precondition.v1_0 >= scn.params.U_M
@@ -243,7 +248,7 @@ def test_random_start_violating_the_precondition_is_flagged(capsys):
 @pytest.mark.slow
 def test_ten_thousand_robots_run():
     scn = load_scenario("random", robots=10_000, seed=0)
-    scn = msgspec.structs.replace(scn, timing=msgspec.structs.replace(scn.timing, duration=0.2))
+    scn = lasting(scn, 0.2)
     res = sim.simulate(scn)
     assert res.goals.robots == 10_000 and res.goals.ticks == 20 and res.goals.collisions == 0
     assert res.goals.max_abs_u <= res.goals.bound_u
@@ -254,7 +259,7 @@ def test_ten_thousand_robots_run():
 
 def test_recording_has_every_channel_ticks_times_robots(tmp_path):
     scn = parse_scenario(EQ_TOML)
-    scn = msgspec.structs.replace(scn, timing=msgspec.structs.replace(scn.timing, duration=10.0))
+    scn = lasting(scn, 10.0)
     res, path = record(scn, tmp_path, run="rec-test")
     n, ticks = scn.robots, scn.ticks
     with open(path, "rb") as f:

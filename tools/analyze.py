@@ -29,7 +29,6 @@ from typing import Literal
 import msgspec
 import numpy as np
 from tqdm import tqdm
-from zflock.world.physics import State
 
 from zflock import keys, protocol
 from zflock.config import Scenario
@@ -42,6 +41,8 @@ from zflock.metrics import (
     goals_table,
 )
 from zflock.recording import Recording, invalid_topic, open_recording
+from zflock.world.physics import State
+
 
 ALL_PAIRS_MAX_ROBOTS = 200  # up to this many robots the per-tick minimum distance is one vectorised pass
 _BLOCK_VALUES = 4_000_000  # array elements per block of vectorised work (bounds memory)
@@ -478,7 +479,7 @@ def comm_stats(rp: Replay) -> dict | None:
     exp_p, lost_p, recv_p = per_pair(expected), per_pair(lost), per_pair(received)
     pairs = [
         {"receiver": int(i), "sender": int(j), "received": int(recv_p[i, j]), "expected": int(exp_p[i, j]), "lost": int(lost_p[i, j])}
-        for i, j in zip(*np.nonzero((exp_p > 0) | (recv_p > 0)))
+        for i, j in zip(*np.nonzero((exp_p > 0) | (recv_p > 0)), strict=True)
     ]
     per_robot = [
         {"id": i, "sent": int(sent[i]), "received": int(recv_p[i].sum()), "expected": int(exp_p[i].sum()), "lost": int(lost_p[i].sum())}

@@ -14,11 +14,12 @@ import time
 from pathlib import Path
 
 import msgspec
-from zflock.tools import analyze
-from zflock.world.sim import simulate
 
 from zflock import keys, protocol, recording
 from zflock.config import Timing, load_scenario
+from zflock.tools import analyze
+from zflock.world.sim import simulate
+
 
 RUN = "bench"
 

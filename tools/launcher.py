@@ -36,7 +36,7 @@ from tqdm import tqdm
 from zflock import keys, protocol
 from zflock.config import Scenario, Timing, load_scenario, parse_scenario, to_toml
 from zflock.errors import LaunchError, ProtocolError, ScenarioError
-from zflock.zenoh_cli import StopSignals, Stopped
+from zflock.zenoh_cli import StopSignals, Stopped, add_zenoh_arguments, open_session, zenoh_config
 
 ROUTER_UP_S = 15.0  # the router must accept connections within this
 STOP_WORLD_S = 10.0  # the world announces the end and waits for the robots (bounded by its own linger)
@@ -173,6 +173,13 @@ def start_router(launch: Launch) -> tuple[Child, str]:
     raise LaunchError(f"the router did not come up; see {router.log}:\n{launch.tail(router)}")
 
 
+def client_config(endpoint: str) -> zenoh.Config:
+    """A client of ``endpoint`` with zflock's defaults (multicast off)."""
+    p = argparse.ArgumentParser()
+    add_zenoh_arguments(p, connect=[endpoint])
+    return zenoh_config(p.parse_args([]))
+
+
 def progress_loop(session: zenoh.Session, scn: Scenario, run: str, launch: Launch, world: Child, stop: StopSignals, show: bool) -> protocol.WorldStatus | None:
     """Follow the world's status until it exits; a node that dies early ends the run."""
     sub = session.declare_subscriber(keys.status(run), zenoh.handlers.FifoChannel(4096))
@@ -250,10 +257,7 @@ def run(args: argparse.Namespace) -> int:
         if local < scn.robots:
             print(f"zflock run: waiting for robots {local}..{scn.robots - 1}: start each with\n"
                   f"  zflock agent {scenario_path} --run {run_id} -e {endpoint} --id I", file=sys.stderr)
-        conf = zenoh.Config()
-        for k, v in (("mode", '"client"'), ("connect/endpoints", f'["{endpoint}"]'), ("scouting/multicast/enabled", "false")):
-            conf.insert_json5(k, v)
-        with zenoh.open(conf) as session:
+        with open_session(client_config(endpoint)) as session:
             status = progress_loop(session, scn, run_id, launch, world, stop, sys.stderr.isatty())
         if world.proc.returncode != 0:
             failure = f"the world exited with {world.proc.returncode}; see {world.log}:\n{launch.tail(world)}"

@@ -11,11 +11,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
 from zflock.agent import control
+from zflock.errors import RecordingError
 from zflock.tools.analyze import Analysis, Replay
 from zflock.world.neighbours import min_distance
-
-from zflock.errors import RecordingError
 
 MAX_POINTS = 3000  # samples per time series
 MAX_LINES = 60  # robots drawn in the per-robot figures (evenly chosen beyond that)

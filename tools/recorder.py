@@ -20,7 +20,7 @@ from zflock import keys, protocol
 from zflock.config import load_scenario
 from zflock.errors import ProtocolError
 from zflock.recording import Recorder, RunInfo
-from zflock.zenoh_cli import DEFAULT_ROUTER, Drops, StopSignals, Stopped, add_zenoh_arguments, run_id, setup_logging, zenoh_config
+from zflock.zenoh_cli import DEFAULT_ROUTER, Drops, StopSignals, Stopped, add_zenoh_arguments, open_session, run_id, setup_logging, zenoh_config
 
 QUIET_S = 0.5  # after done: stop once nothing arrived for this long ...
 DRAIN_MAX_S = 10.0  # ... or this long after done at most
@@ -42,7 +42,7 @@ def main(conf: zenoh.Config, args: argparse.Namespace, stop: StopSignals) -> int
     dec = protocol.decoder()
     n = scn.robots
     counters = {"recorded": 0, "invalid": 0}
-    with zenoh.open(conf) as session, Recorder(args.out, RunInfo.for_scenario(scn, run, scn.runtime.mode)) as rec:
+    with open_session(conf) as session, Recorder(args.out, RunInfo.for_scenario(scn, run, scn.runtime.mode)) as rec:
 
         def record(sample: zenoh.Sample) -> protocol.Message | None:
             key = str(sample.key_expr)

@@ -11,7 +11,7 @@ import threading
 
 import zenoh
 
-from zflock.zenoh_cli import DEFAULT_ROUTER, StopSignals, add_zenoh_arguments, setup_logging, zenoh_config
+from zflock.zenoh_cli import DEFAULT_ROUTER, StopSignals, add_zenoh_arguments, open_session, setup_logging, zenoh_config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -20,7 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(conf: zenoh.Config, stop: StopSignals) -> None:
     log = setup_logging("router")
-    with zenoh.open(conf) as session:
+    with open_session(conf) as session:
         log.info("router %s listening on %s", session.zid(), conf.get_json("listen/endpoints"))
         idle = threading.Event()
         while not stop.requested:

@@ -40,7 +40,7 @@ from zflock.errors import ProtocolError
 from zflock.world.layouts import initial_state
 from zflock.world.neighbours import pairs_within
 from zflock.world.physics import State, apply_limits, rk4_step
-from zflock.zenoh_cli import DEFAULT_ROUTER, Drops, StopSignals, Stopped, Waker, add_zenoh_arguments, run_id, setup_logging, zenoh_config
+from zflock.zenoh_cli import DEFAULT_ROUTER, Drops, StopSignals, Stopped, Waker, add_zenoh_arguments, open_session, run_id, setup_logging, zenoh_config
 
 WAKE = "wake"  # robot id chunk of the world's local wake-up key (never a number, so never a robot)
 STATUS_EVERY_S = 0.1  # progress status while running [wall s]
@@ -403,7 +403,7 @@ def main(conf: zenoh.Config, args: argparse.Namespace, stop: StopSignals) -> int
     scn = load_scenario(args.scenario)
     run = args.run
     drops = Drops(log)
-    with zenoh.open(conf) as session:
+    with open_session(conf) as session:
         world = World(session, scn, run, drops, log)
         log.info("run %s: %s, %d robots, %s, %d ticks of %g s", run, scn.name, world.n, scn.runtime.mode, world.ticks, world.dt)
         try:

@@ -185,6 +185,10 @@ def decode(dec: msgspec.json.Decoder, payload: bytes | bytearray | memoryview, *
             raise ProtocolError(f"robot id {rid} outside 0..{robots - 1}")
     if isinstance(msg, Command) and len(msg.neighbours) != len(msg.neighbour_ticks):
         raise ProtocolError("cmd: neighbours and neighbour_ticks differ in length")
+    if isinstance(msg, Graph) and len(msg.src) != len(msg.dst):
+        raise ProtocolError("graph: src and dst differ in length")
+    if isinstance(msg, RxLog) and not len(msg.senders) == len(msg.sender_ticks) == len(msg.age_ns):
+        raise ProtocolError("rx: senders, sender_ticks and age_ns differ in length")
     if isinstance(msg, ProjectionAgents):
         for a in msg.agents:
             if not all(math.isfinite(getattr(a, f)) for f in _AGENT_FLOATS):

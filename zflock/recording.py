@@ -11,7 +11,8 @@
   lines, obstacles as cylinders) derived here from the latest odometry per robot whenever a Graph
   is written, at ``scene_hz`` of simulated time, so Foxglove's 3D panel needs no set-up.
 - Crash safety: chunks close at ``CHUNK_BYTES`` or ``FLUSH_INTERVAL_S`` of wall time, whichever
-  comes first, and go to the OS at once, so a SIGKILLed writer loses at most about a second.
+  comes first, and go to the OS at once (no Python buffer), so a SIGKILLed writer loses at most
+  the open chunk: about half a second.
   ``close`` is idempotent, thread-safe, and may be called from a signal handler (see there).
 
 Reading: ``open_recording`` uses the indexed summary on a finished file and scans the record
@@ -48,6 +49,7 @@ import zflock
 from zflock import keys, protocol
 from zflock.config import Scenario, parse_scenario, to_toml
 from zflock.errors import ProtocolError, RecordingError, ScenarioError
+
 
 CHUNK_BYTES = 256 * 1024  # uncompressed; ~0.4 s of a 15-robot realtime run (~4k msg/s, ~150 B)
 FLUSH_INTERVAL_S = 0.5  # wall: a chunk is closed and handed to the OS at least this often
@@ -391,8 +393,8 @@ class _SceneBuilder:
             )
             for i, m in sorted(shown.items())
         ]
-        points: list[FxVector3] = []
-        for a, b in sorted({(min(s, d), max(s, d)) for s, d in zip(g.src, g.dst) if s in shown and d in shown}):
+        points: list[FxVector3] = []  # protocol.decode lets unequal src/dst through: pair what pairs
+        for a, b in sorted({(min(s, d), max(s, d)) for s, d in zip(g.src, g.dst, strict=False) if s in shown and d in shown}):
             pa, pb = shown[a], shown[b]
             points += (FxVector3(pa.x, pa.y, 0.0), FxVector3(pb.x, pb.y, 0.0))
         edges = FxLine(2, _ORIGIN, 0.04, False, points, _EDGE_COLOR, [], [])
@@ -442,6 +444,37 @@ def schema_for(t: type) -> dict:
     return s
 
 
+class _OsFile:
+    """A write-only file that hands every write straight to the OS, where a SIGKILL cannot take it back.
+
+    The mcap writer writes whole records (a chunk and its indexes at a time), so this costs a few
+    system calls per chunk; a Python buffer would instead hold a chunk's tail until the next one.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._pos = 0
+
+    def write(self, data: bytes) -> int:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self._fd, view) :]
+        self._pos += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self._pos
+
+    def flush(self) -> None:
+        """Nothing is buffered here."""
+
+    def fileno(self) -> int:
+        return self._fd
+
+    def close(self) -> None:
+        os.close(self._fd)
+
+
 _scene_encoder = msgspec.json.Encoder()
 _KEY_CACHE = 65536
 _U64_MAX = 2**64 - 1
@@ -476,13 +509,12 @@ class Recorder:
         scn = info.scenario()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
-            self._file = open(self.path, "wb")  # noqa: SIM115 - open for the recorder's lifetime
+            self._file = _OsFile(self.path)
         except OSError as exc:
             raise RecordingError(f"cannot write {self.path}: {exc}") from exc
         self._writer = Writer(self._file, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library=f"zflock {zflock.__version__}")
         self._writer.add_metadata(METADATA_NAME, info.as_metadata())
-        self._file.flush()  # the run's metadata survives even an immediate kill
         self._flush_interval_s = flush_interval_s
         self._last_flush = time.monotonic()
         self._schemas: dict[str, int] = {}
@@ -631,7 +663,6 @@ class Recorder:
             try:
                 self._writer.add_metadata(SUMMARY_NAME, self.summary())
                 self._writer.finish()
-                self._file.flush()
                 os.fsync(self._file.fileno())
             except OSError as exc:
                 raise RecordingError(f"cannot finish {self.path}: {exc}") from exc

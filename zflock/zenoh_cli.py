@@ -34,7 +34,7 @@ MODES = ("client", "peer", "router")
 
 
 class ZenohConfigError(ZflockError):
-    """A Zenoh configuration file or flag value was refused."""
+    """A Zenoh configuration file or flag value was refused, or no session could be opened with it."""
 
 
 def add_zenoh_arguments(
@@ -94,6 +94,14 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
         multicast = json.loads(conf.get_json("scouting/multicast/enabled")) is True
     _insert(conf, "scouting/multicast/enabled", multicast)
     return conf
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    """``zenoh.open`` with a clear error (e.g. a client whose router is not up yet)."""
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise ZenohConfigError(f"cannot open a Zenoh session (connect {conf.get_json('connect/endpoints')}): {exc}") from None
 
 
 def _insert(conf: zenoh.Config, key: str, value: Any) -> None:

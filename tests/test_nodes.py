@@ -1,0 +1,227 @@
+"""Node message handling with real Zenoh sessions in this process (two peers on loopback) and a real
+recorder process: hostile input is counted and dropped, never a crash, and the lockstep robot uses
+exactly the tick k-1 states."""
+
+from __future__ import annotations
+
+import logging
+import socket
+import subprocess
+import sys
+import time
+
+import msgspec
+import pytest
+import zenoh
+
+from zflock import keys, protocol
+from zflock.agent.brain import Brain
+from zflock.agent.node import Robot
+from zflock.config import load_scenario
+from zflock.recording import INVALID_TOPIC_LEAF, open_recording
+from zflock.world.layouts import initial_state
+from zflock.world.node import World
+from zflock.zenoh_cli import Drops
+
+RUN = "nodetest"
+LOG = logging.getLogger("test_nodes")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _peer(listen: str | None = None, connect: str | None = None) -> zenoh.Config:
+    c = zenoh.Config()
+    c.insert_json5("mode", '"peer"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    if listen:
+        c.insert_json5("listen/endpoints", f'["{listen}"]')
+    if connect:
+        c.insert_json5("connect/endpoints", f'["{connect}"]')
+    return c
+
+
+@pytest.fixture
+def peers():
+    """Two directly connected peer sessions: (node side, test side)."""
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    with zenoh.open(_peer(listen=ep)) as a, zenoh.open(_peer(connect=ep)) as b:
+        yield a, b
+
+
+def _until(cond, timeout_s: float = 5.0, step=None, what: str = "") -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        if step:
+            step()
+        time.sleep(0.005)
+
+
+def _state(i: int, tick: int, st, run: str = RUN) -> protocol.RobotState:
+    return protocol.RobotState(
+        run=run, tick=tick, t_ns=round(tick * 0.01 * 1e9), id=i, x=float(st.x[i]), y=float(st.y[i]),
+        theta=float(st.theta[i]), v=float(st.v[i]), w=float(st.w[i]), sent_ns=time.time_ns(),
+    )
+
+
+def _odom(i: int, tick: int, st) -> protocol.Odometry:
+    return protocol.Odometry(
+        run=RUN, tick=tick, t_ns=round(tick * 0.01 * 1e9), id=i, x=float(st.x[i]), y=float(st.y[i]),
+        theta=float(st.theta[i]), v=float(st.v[i]), w=float(st.w[i]),
+    )
+
+
+def test_robot_counts_hostile_states_and_keeps_working(peers):
+    a, b = peers
+    scn = load_scenario("paper-free")
+    st = initial_state(scn)
+    drops = Drops(LOG)
+    robot = Robot(a, scn, 0, RUN, drops, LOG)
+    robot.tick = 1
+    cell = keys.cell_of(float(st.x[1]), float(st.y[1]), scn.runtime.cell_size)
+    good = protocol.encode(_state(1, 0, st))
+
+    def put(payload: bytes, sender: int = 1) -> None:
+        b.put(keys.state(RUN, cell, sender), payload)
+
+    # The peers exchange subscriptions asynchronously: send the good state until it is in.
+    _until(lambda: 1 in robot.by_tick.get(0, {}), step=lambda: (put(good), robot.drain_states()), what="a first state")
+    hostile = [  # (payload, key's robot id, expected drop reason)
+        (b"garbage", 1, "state_invalid"),
+        (b"{}", 1, "state_invalid"),
+        (b'{"type":"state"}', 1, "state_invalid"),
+        (protocol.encode(_state(1, 0, st, run="other")), 1, "state_invalid"),
+        (good.replace(b'"x":', b'"x":1e999,"_x":'), 1, "state_invalid"),  # x = inf
+        (protocol.encode(_odom(1, 0, st)), 1, "state_wrong_type"),
+        (protocol.encode(_state(2, 0, st)), 1, "state_wrong_id"),  # key says robot 1
+        (protocol.encode(_state(0, 0, st)), 0, "state_wrong_id"),  # someone else claiming our id
+        (protocol.encode(msgspec.structs.replace(_state(1, 0, st), tick=2**40)), 1, "state_off_tick"),
+    ]
+    for payload, sender, _ in hostile:
+        put(payload, sender)
+    want: dict[str, int] = {}
+    for *_, reason in hostile:
+        want[reason] = want.get(reason, 0) + 1
+    _until(lambda: all(drops.counters.get(k, 0) >= n for k, n in want.items()), step=robot.drain_states,
+           what=f"drop counters {want}, have {drops.counters}")
+    assert {k: drops.counters.get(k, 0) for k in want} == want, drops.counters
+    put(protocol.encode(_state(1, 1, st)))
+    _until(lambda: 1 in robot.by_tick.get(1, {}), step=robot.drain_states, what="a valid state after the hostile ones")
+
+
+def test_lockstep_robot_uses_exactly_the_previous_ticks_states(peers):
+    a, b = peers
+    scn = load_scenario("paper-free")
+    st = initial_state(scn)
+    drops = Drops(LOG)
+    robot = Robot(a, scn, 0, RUN, drops, LOG)
+    cmds = b.declare_subscriber(keys.cmd(RUN, 0), zenoh.handlers.FifoChannel(64))
+    rxs = b.declare_subscriber(keys.rx(RUN, 0), zenoh.handlers.FifoChannel(64))
+    senders = [1, 2, 3, 4, 5]
+
+    def put_states(tick: int) -> None:
+        for i in senders:
+            cell = keys.cell_of(float(st.x[i]), float(st.y[i]), scn.runtime.cell_size)
+            b.put(keys.state(RUN, cell, i), protocol.encode(_state(i, tick, st)))
+
+    robot.tick = 1
+    _until(lambda: set(senders) <= robot.by_tick.get(0, {}).keys(), step=lambda: (put_states(0), robot.drain_states()),
+           what="tick-0 states of robots 1..5")
+    put_states(1)  # a neighbour already at tick 1: must wait for tick 2
+    _until(lambda: set(senders) <= robot.by_tick.get(1, {}).keys(), step=robot.drain_states, what="tick-1 states")
+    odom = _odom(0, 1, st)
+    robot.lockstep_tick(odom)
+    cmd = _recv(cmds)
+    expected = Brain(0, scn).decide(odom, [_state(i, 0, st) for i in senders], [])
+    assert (cmd.u, cmd.tau, cmd.neighbours) == (expected.u, expected.tau, expected.neighbours), (cmd, expected)
+    assert set(cmd.neighbour_ticks) <= {0}, f"tick-1 command used states of ticks {cmd.neighbour_ticks}"
+    assert cmd.neighbours, "robots 1..5 are within range of robot 0 on the paper's circles"
+    rx = _recv(rxs)
+    assert set(rx.senders) == set(senders) and set(rx.sender_ticks) == {0, 1}, rx
+    assert robot.by_tick.get(1), "the early tick-1 states must be kept for tick 2"
+
+
+def _recv(sub, timeout_s: float = 5.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        s = sub.try_recv()
+        if s is not None:
+            return protocol.decoder().decode(s.payload.to_bytes())
+        time.sleep(0.002)
+    raise AssertionError("no message")
+
+
+def test_world_counts_hostile_commands(peers):
+    a, b = peers
+    scn = load_scenario("paper-free")
+    drops = Drops(LOG)
+    world = World(a, scn, RUN, drops, LOG)
+    good = protocol.encode(protocol.Command(run=RUN, tick=0, t_ns=0, id=3, u=0.1, tau=0.2))
+    taken: list[protocol.Command] = []
+
+    def pump() -> None:
+        while (s := world.cmd_sub.try_recv()) is not None:
+            m = world.take(s)
+            if m is not None:
+                taken.append(m)
+
+    _until(lambda: taken, step=lambda: (b.put(keys.cmd(RUN, 3), good), pump()), what="a first command")
+    hostile = [
+        (3, b"\xff\xfe", "cmd_invalid"),
+        (3, good.replace(b'"u":0.1', b'"u":1e999'), "cmd_invalid"),
+        (3, good.replace(RUN.encode(), b"elsewhere"), "cmd_invalid"),
+        (3, protocol.encode(protocol.Command(run=RUN, tick=0, t_ns=0, id=99, u=0, tau=0)), "cmd_invalid"),  # id >= N
+        (3, protocol.encode(protocol.Command(run=RUN, tick=0, t_ns=0, id=4, u=0, tau=0)), "cmd_id_mismatch"),
+        (3, protocol.encode(protocol.Graph(run=RUN, tick=0, t_ns=0)), "cmd_wrong_type"),
+        (3, good.replace(b'"neighbours":[]', b'"neighbours":[1]'), "cmd_invalid"),  # lists of unequal length
+    ]
+    n_before = len(taken)
+    for rid, payload, _ in hostile:
+        b.put(keys.cmd(RUN, rid), payload)
+    want: dict[str, int] = {}
+    for *_, reason in hostile:
+        want[reason] = want.get(reason, 0) + 1
+    _until(lambda: all(drops.counters.get(k, 0) >= n for k, n in want.items()), step=pump, what=f"{want}, have {drops.counters}")
+    assert {k: drops.counters[k] for k in want} == want, drops.counters
+    assert len(taken) - n_before <= 1, "no hostile command may be taken (one extra good one may still arrive)"
+    world.finish("aborted", "test over")
+
+
+def test_recorder_process_keeps_hostile_samples_apart(tmp_path):
+    """A real `zflock record` process (peer, listening): valid messages recorded, invalid ones kept raw and counted."""
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    out = tmp_path / "rec.mcap"
+    log = open(tmp_path / "rec.log", "wb")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "zflock.tools.cli", "record", "paper-free", "--run", RUN, "--out", str(out), "-m", "peer", "-l", ep],
+        stdout=log, stderr=subprocess.STDOUT,
+    )
+    try:
+        with zenoh.open(_peer(connect=ep)) as s:
+            alive = s.liveliness().declare_subscriber(keys.alive_node(RUN, "recorder"), zenoh.handlers.FifoChannel(8), history=True)
+            _until(lambda: alive.try_recv() is not None, timeout_s=30, what="the recorder's liveliness token")
+            status = lambda state: protocol.encode(protocol.WorldStatus(run=RUN, tick=0, t_ns=0, state=state, ticks=10))  # noqa: E731
+            s.put(keys.status(RUN), status("waiting"))
+            bad = [b"not json", b'{"type":"odom"}', protocol.encode(protocol.Odometry(run=RUN, tick=0, t_ns=0, id=500, x=0, y=0, theta=0, v=0, w=0))]
+            for p in bad:
+                s.put(keys.odom(RUN, 1), p)
+            s.put(keys.odom(RUN, 1), protocol.encode(protocol.Odometry(run=RUN, tick=0, t_ns=0, id=1, x=1, y=2, theta=0, v=0, w=0)))
+            s.put(keys.status(RUN), status("done"))
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, (tmp_path / "rec.log").read_text()
+    rec = open_recording(out)
+    assert not rec.truncated, rec.note
+    topics = [t for t, *_ in rec.messages()]
+    invalid = f"{keys.run_prefix(RUN)}/{INVALID_TOPIC_LEAF}"
+    assert topics.count(invalid) == len(bad), f"invalid samples kept: {topics.count(invalid)} of {len(bad)}"
+    assert topics.count(keys.channel(keys.odom(RUN, 1))) == 1, topics
+    assert topics.count(keys.status(RUN)) == 2, topics

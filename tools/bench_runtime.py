@@ -1,0 +1,227 @@
+"""``python -m zflock.tools.bench_runtime``: the distributed runtime's speed and memory, one table.
+
+1. Floor: raw Zenoh ping-pong (100 B) between two client sessions through the run's router.
+   A lockstep tick needs at least one world -> robot -> world round trip, so 1/RTT ticks/s.
+2. Lockstep paper-free, 15 robot processes, 100 s at dt = 0.01 (10,000 ticks), with recorder:
+   ticks/s wall from the world's status stamps; CPU per tick by process kind (/proc/<pid>/stat).
+3. Realtime, 50 robot processes (the random layout) at control_hz = 50: control deadlines met.
+4. Memory per robot process (RSS and PSS from /proc/<pid>/smaps_rollup, sampled mid-run), and
+   state messages received per robot per tick against its neighbour count (from the recording).
+
+Everything runs through the same node programs and launcher process management as ``zflock run``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import msgspec
+import numpy as np
+
+from zflock import keys, protocol
+from zflock.config import Scenario, Timing, load_scenario, to_toml
+from zflock.recording import open_recording
+from zflock.tools.launcher import Launch, client_config, start_router
+from zflock.zenoh_cli import open_session
+
+CLK = os.sysconf("SC_CLK_TCK")
+
+
+def ping_pong(endpoint: str, rounds: int = 2000, size: int = 100) -> list[float]:
+    """Round-trip times [s] of ``size``-byte messages between two clients via the router."""
+    import zenoh
+
+    with open_session(client_config(endpoint)) as a, open_session(client_config(endpoint)) as b:
+        ping = a.declare_publisher("zflock-bench/ping", congestion_control=zenoh.CongestionControl.BLOCK)
+        pong = b.declare_publisher("zflock-bench/pong", congestion_control=zenoh.CongestionControl.BLOCK)
+        b_in = b.declare_subscriber("zflock-bench/ping", zenoh.handlers.FifoChannel(4096))
+        a_in = a.declare_subscriber("zflock-bench/pong", zenoh.handlers.FifoChannel(4096))
+        payload = bytes(size)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:  # until both subscriptions are routed
+            ping.put(payload)
+            pong.put(payload)
+            if _recv_for(b_in, 0.05) is not None and _recv_for(a_in, 0.05) is not None:
+                break
+        time.sleep(0.1)  # let the warm-up's last samples land, then drop them
+        while b_in.try_recv() is not None or a_in.try_recv() is not None:
+            pass
+        rtts = []
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            ping.put(payload)
+            b_in.recv()
+            pong.put(payload)
+            a_in.recv()
+            rtts.append(time.perf_counter() - t0)
+        return rtts
+
+
+def _recv_for(sub, timeout_s: float):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        s = sub.try_recv()
+        if s is not None:
+            return s
+        time.sleep(0.001)
+    return None
+
+
+def _cpu_s(pid: int) -> float | None:
+    try:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(f[11]) + int(f[12])) / CLK
+
+
+def _memory_kb(pid: int) -> tuple[int, int] | None:
+    try:
+        text = Path(f"/proc/{pid}/smaps_rollup").read_text()
+    except OSError:
+        return None
+    vals = {line.split(":")[0]: int(line.split()[1]) for line in text.splitlines()[1:] if line.endswith("kB")}
+    return vals.get("Rss", 0), vals.get("Pss", 0)
+
+
+def distributed(scn: Scenario, folder: Path, *, recorder: bool = True, timeout_s: float = 3600) -> dict:
+    """One run through router, (recorder,) world and robot processes; measurements while it runs."""
+    launch = Launch(folder)
+    path = folder / "scenario.toml"
+    path.write_text(to_toml(scn))
+    run = "bench"
+    mcap = folder / "run.mcap"
+    try:
+        _router, endpoint = start_router(launch)
+        rtts = ping_pong(endpoint)
+        common = [str(path), "--run", run, "-e", endpoint]
+        if recorder:
+            launch.start("recorder", ["record", *common, "--out", str(mcap)])
+        robots = [launch.start(f"robot{i}", ["agent", *common, "--id", str(i)]) for i in range(scn.robots)]
+        world = launch.start("world", ["world", *common] + ([] if recorder else ["--no-recorder"]))
+        cpu: dict[str, float] = {}
+        mem: list[tuple[int, int]] = []
+        started = time.monotonic()
+        while world.alive() and time.monotonic() - started < timeout_s:
+            for c in launch.children:
+                v = _cpu_s(c.proc.pid)
+                if v is not None:
+                    cpu[c.name] = v
+            if not mem and time.monotonic() - started > 8:  # mid-run: every robot has its session and cells
+                mem = [m for m in (_memory_kb(r.proc.pid) for r in robots) if m]
+            time.sleep(0.5)
+        launch.wait([c for c in launch.children if c.name == "recorder"], 60)
+    finally:
+        launch.stop([c for c in launch.children if c.name != "router"])
+        launch.stop([c for c in launch.children if c.name == "router"])
+    out = {"rtt": rtts, "cpu": cpu, "mem": mem}
+    if recorder:
+        out.update(_from_recording(mcap, scn))
+    return out
+
+
+def _from_recording(mcap: Path, scn: Scenario) -> dict:
+    rec = open_recording(mcap)
+    dec = protocol.decoder()
+    statuses = [m for _t, m in rec.decoded([keys.status(rec.info.run)])]
+    running = [m for m in statuses if m.state == "running"]
+    done = [m for m in statuses if m.state == "done"]
+    rx_per_tick: dict[int, list[int]] = {}
+    nb_per_tick: dict[int, list[int]] = {}
+    health: dict[str, dict[str, int]] = {}
+    for topic, payload, _lt, _pt in rec.messages([keys.channel(keys.rx(rec.info.run, 0)), keys.channel(keys.cmd(rec.info.run, 0)),
+                                                   keys.channel(keys.health(rec.info.run, "x"))]):
+        m = dec.decode(payload)
+        if isinstance(m, protocol.RxLog):
+            rx_per_tick.setdefault(m.id, []).append(len(m.senders))
+        elif isinstance(m, protocol.Command):
+            nb_per_tick.setdefault(m.id, []).append(len(m.neighbours))
+        elif isinstance(m, protocol.Health):
+            health[m.node] = m.counters
+    wall = (done[0].wall_ns - running[0].wall_ns) * 1e-9 if running and done else float("nan")
+    return {
+        "wall_s": wall,
+        "ticks": done[0].tick if done else 0,
+        "rx": [float(np.mean(v)) for _i, v in sorted(rx_per_tick.items())],
+        "nb": [float(np.mean(v)) for _i, v in sorted(nb_per_tick.items())],
+        "health": health,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m zflock.tools.bench_runtime", description=__doc__.split("\n")[0])
+    ap.add_argument("--lockstep-duration", type=float, default=100.0, help="simulated s of the lockstep run (default 100: 10,000 ticks)")
+    ap.add_argument("--realtime-robots", type=int, default=50)
+    ap.add_argument("--realtime-duration", type=float, default=20.0)
+    args = ap.parse_args(argv)
+    base = Path(tempfile.mkdtemp(prefix="zflock-bench-"))
+    load0 = os.getloadavg()[0]
+    rows: list[tuple[str, str, str]] = []
+
+    free = load_scenario("paper-free")
+    free = msgspec.structs.replace(free, timing=Timing(dt=free.timing.dt, duration=args.lockstep_duration))
+    print(f"lockstep: paper-free, {free.robots} robots, {free.ticks} ticks ...", file=sys.stderr)
+    ls = distributed(free, base / "lockstep")
+    rtt = np.array(ls["rtt"]) * 1e6
+    floor = 1e6 / statistics.median(rtt)
+    tps = ls["ticks"] / ls["wall_s"]
+    rows += [
+        ("Zenoh ping-pong via router, 100 B", f"median {np.median(rtt):.0f} us, p99 {np.percentile(rtt, 99):.0f} us", f"floor {floor:.0f} ticks/s"),
+        (f"lockstep paper-free, {free.robots} robots, {ls['ticks']} ticks", f"{ls['wall_s']:.1f} s wall", f"{tps:.0f} ticks/s (target >= 500)"),
+    ]
+    ticks = max(ls["ticks"], 1)
+    by_kind: dict[str, float] = {}
+    for name, s in ls["cpu"].items():
+        kind = "robot (each)" if name.startswith("robot") else name
+        by_kind[kind] = by_kind.get(kind, 0.0) + s
+    by_kind["robot (each)"] /= free.robots
+    total = sum(v for k, v in ls["cpu"].items())
+    rows.append(("  CPU per tick, all processes", f"{total / ticks * 1e6:.0f} us", f"{total / ls['wall_s']:.2f} cores busy"))
+    for kind in ("robot (each)", "world", "router", "recorder"):
+        rows.append((f"  CPU per tick, {kind}", f"{by_kind.get(kind, 0.0) / ticks * 1e6:.0f} us", ""))
+    rx, nb = np.array(ls["rx"]), np.array(ls["nb"])
+    rows.append(("  states received per robot per tick", f"mean {rx.mean():.1f} (min {rx.min():.1f}, max {rx.max():.1f})",
+                 f"neighbours used {nb.mean():.1f}; {rx.sum() / max(nb.sum(), 1e-9):.2f}x"))
+    if ls["mem"]:
+        rss = np.array([m[0] for m in ls["mem"]]) / 1024
+        pss = np.array([m[1] for m in ls["mem"]]) / 1024
+        rows.append(("memory per robot process", f"RSS {rss.mean():.1f} MB (max {rss.max():.1f})", f"PSS {pss.mean():.1f} MB (max {pss.max():.1f})"))
+
+    rt_scn = load_scenario("random", robots=args.realtime_robots)
+    rt_scn = msgspec.structs.replace(
+        rt_scn, timing=Timing(dt=rt_scn.timing.dt, duration=args.realtime_duration),
+        runtime=msgspec.structs.replace(rt_scn.runtime, mode="realtime"),
+    )
+    print(f"realtime: random, {rt_scn.robots} robots at {rt_scn.runtime.control_hz:g} Hz, {args.realtime_duration:g} s ...", file=sys.stderr)
+    rt = distributed(rt_scn, base / "realtime")
+    steps = sum(c.get("control_steps", 0) for n, c in rt["health"].items() if n.startswith("robot"))
+    misses = sum(c.get("deadline_misses", 0) for n, c in rt["health"].items() if n.startswith("robot"))
+    met = steps / (steps + misses) if steps + misses else float("nan")
+    rx, nb = np.array(rt["rx"]), np.array(rt["nb"])
+    total = sum(rt["cpu"].values())
+    rows += [
+        (f"realtime random, {rt_scn.robots} robots at {rt_scn.runtime.control_hz:g} Hz", f"{steps} control steps, {misses} missed",
+         f"{met * 100:.2f} % deadlines met (target >= 99 %)"),
+        ("  CPU, all processes", f"{total / rt_scn.timing.duration:.2f} cores busy", ""),
+        ("  states received per robot per step", f"mean {rx.mean():.1f} (max {rx.max():.1f})", f"neighbours used {nb.mean():.1f}"),
+    ]
+    if rt["mem"]:
+        rss = np.array([m[0] for m in rt["mem"]]) / 1024
+        pss = np.array([m[1] for m in rt["mem"]]) / 1024
+        rows.append(("  memory per robot process", f"RSS {rss.mean():.1f} MB", f"PSS {pss.mean():.1f} MB"))
+
+    w = [max(len(r[i]) for r in rows) for i in range(3)]
+    print(f"zflock runtime benchmark ({os.cpu_count()} cores, load before start {load0:.2f}); runs in {base}")
+    for r in rows:
+        print(f"  {r[0]:<{w[0]}}  {r[1]:<{w[1]}}  {r[2]}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
