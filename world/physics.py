@@ -32,7 +32,8 @@ class State(NamedTuple):
 def _derivative(s: np.ndarray, u: np.ndarray, tau: np.ndarray) -> np.ndarray:
     """s: (5, N) rows x, y, theta, v, w -> ds/dt (5, N)."""
     _, _, theta, v, w = s
-    return np.stack([v * np.cos(theta), v * np.sin(theta), w, u, tau])
+    e = np.exp(1j * theta)  # cos and sin in one pass: the step's most expensive part at large N
+    return np.stack([v * e.real, v * e.imag, w, u, tau])
 
 
 def rk4_step(state: State, u: np.ndarray, tau: np.ndarray, dt: float) -> State:
