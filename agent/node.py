@@ -33,13 +33,25 @@ import random
 import time
 
 import zenoh
+from zflock.agent.brain import Brain
+from zflock.world.layouts import initial_state
 
 from zflock import keys, protocol
-from zflock.agent.brain import Brain
 from zflock.config import Scenario, load_scenario
 from zflock.errors import ProtocolError, ScenarioError
-from zflock.world.layouts import initial_state
-from zflock.zenoh_cli import DEFAULT_ROUTER, Drops, StopSignals, Stopped, Waker, add_zenoh_arguments, open_session, run_id, setup_logging, zenoh_config
+from zflock.zenoh_cli import (
+    DEFAULT_ROUTER,
+    Drops,
+    Stopped,
+    StopSignals,
+    Waker,
+    add_zenoh_arguments,
+    open_session,
+    probability,
+    run_id,
+    setup_logging,
+    zenoh_config,
+)
 
 STATE_WAIT_S = 1.0  # lockstep: longest wait for an expected neighbour state (a dead one never comes)
 HEALTH_EVERY_S = 1.0
@@ -51,20 +63,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", type=int, required=True, help="robot id, 0 .. N-1")
     p.add_argument("--run", required=True, type=run_id, help="run id")
     p.add_argument(
-        "--drop-states", type=_fraction, default=0.0, metavar="P",
+        "--drop-states", type=probability, default=0.0, metavar="P",
         help="fault injection: drop each received state message with probability P (seeded; default 0)",
     )
     add_zenoh_arguments(p, connect=[DEFAULT_ROUTER])
-
-
-def _fraction(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not 0.0 <= v < 1.0:
-        raise argparse.ArgumentTypeError(f"{v} is not in [0, 1)")
-    return v
 
 
 class Robot:

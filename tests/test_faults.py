@@ -18,8 +18,8 @@ import time
 from pathlib import Path
 
 import pytest
+from test_runtime import CLI, check_equals_sim, goals_failed, write_scenario, zflock_run
 
-from test_runtime import CLI, goals_failed, write_scenario, zflock_run, check_equals_sim
 from zflock.config import load_scenario
 from zflock.recording import open_recording
 

@@ -13,14 +13,14 @@ import time
 import msgspec
 import pytest
 import zenoh
-
-from zflock import keys, protocol
 from zflock.agent.brain import Brain
 from zflock.agent.node import Robot
-from zflock.config import load_scenario
-from zflock.recording import INVALID_TOPIC_LEAF, open_recording
 from zflock.world.layouts import initial_state
 from zflock.world.node import World
+
+from zflock import keys, protocol
+from zflock.config import load_scenario
+from zflock.recording import INVALID_TOPIC_LEAF, open_recording
 from zflock.zenoh_cli import Drops
 
 RUN = "nodetest"
@@ -205,7 +205,7 @@ def test_recorder_process_keeps_hostile_samples_apart(tmp_path):
         with zenoh.open(_peer(connect=ep)) as s:
             alive = s.liveliness().declare_subscriber(keys.alive_node(RUN, "recorder"), zenoh.handlers.FifoChannel(8), history=True)
             _until(lambda: alive.try_recv() is not None, timeout_s=30, what="the recorder's liveliness token")
-            status = lambda state: protocol.encode(protocol.WorldStatus(run=RUN, tick=0, t_ns=0, state=state, ticks=10))  # noqa: E731
+            status = lambda state: protocol.encode(protocol.WorldStatus(run=RUN, tick=0, t_ns=0, state=state, ticks=10))
             s.put(keys.status(RUN), status("waiting"))
             bad = [b"not json", b'{"type":"odom"}', protocol.encode(protocol.Odometry(run=RUN, tick=0, t_ns=0, id=500, x=0, y=0, theta=0, v=0, w=0))]
             for p in bad:

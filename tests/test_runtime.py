@@ -21,11 +21,18 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
+from zflock.world.sim import simulate
 
 from zflock import keys, protocol
-from zflock.config import ExplicitLayout, RobotStart, Scenario, Timing, load_scenario, to_toml
+from zflock.config import (
+    ExplicitLayout,
+    RobotStart,
+    Scenario,
+    Timing,
+    load_scenario,
+    to_toml,
+)
 from zflock.recording import open_recording
-from zflock.world.sim import simulate
 
 CLI = [sys.executable, "-m", "zflock.tools.cli"]
 
@@ -178,6 +185,7 @@ def test_lockstep_paper_obstacle_equals_sim(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)
 @pytest.mark.parametrize("name", ["paper-free", "paper-obstacle"])
 def test_lockstep_full_length_equals_sim_and_meets_goals(tmp_path, name):
     scn = load_scenario(name)
@@ -203,6 +211,7 @@ def test_realtime_smoke(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)
 @pytest.mark.parametrize("name", ["paper-free", "paper-obstacle"])
 def test_realtime_full_length_meets_goals(tmp_path, name):
     g, _run = zflock_run(name, tmp_path / "out", "--mode", "realtime", timeout_s=3600)
@@ -297,3 +306,22 @@ def test_killed_robot_is_noticed_the_rest_go_on_it_rejoins_and_ctrl_c_cleans_up(
             if p is not None and p.poll() is None:
                 p.kill()
                 p.wait()
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--robots", "0"], "--robots"),
+        (["--mode", "fast"], "--mode"),
+        (["--drop-states", "1.5"], "--drop-states"),
+        (["--duration", "-1"], "--duration"),
+        (["--seed", "-4"], "--seed"),
+        (["no-such-scenario"], "no scenario"),
+        (["--local-robots", "99"], "--local-robots"),
+    ],
+)
+def test_zflock_run_bad_arguments_exit_2(tmp_path, argv, message):
+    r = subprocess.run([*CLI, "run", *argv, "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, f"zflock run {argv}: rc={r.returncode} stderr={r.stderr}"
+    assert message in r.stderr, f"zflock run {argv}: {r.stderr}"
+    assert not any(tmp_path.iterdir()), f"zflock run {argv} left {list(tmp_path.iterdir())}"

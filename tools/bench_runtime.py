@@ -1,6 +1,7 @@
 """``python -m zflock.tools.bench_runtime``: the distributed runtime's speed and memory, one table.
 
-1. Floor: raw Zenoh ping-pong (100 B) between two client sessions through the run's router.
+1. Floor: raw Zenoh ping-pong (100 B) between two client sessions through the run's router
+   (after the run, on the same router).
    A lockstep tick needs at least one world -> robot -> world round trip, so 1/RTT ticks/s.
 2. Lockstep paper-free, 15 robot processes, 100 s at dt = 0.01 (10,000 ticks), with recorder:
    ticks/s wall from the world's status stamps; CPU per tick by process kind (/proc/<pid>/stat).
@@ -14,6 +15,7 @@ Everything runs through the same node programs and launcher process management a
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import statistics
 import sys
@@ -23,11 +25,11 @@ from pathlib import Path
 
 import msgspec
 import numpy as np
+from zflock.tools.launcher import Launch, client_config, start_router
 
 from zflock import keys, protocol
 from zflock.config import Scenario, Timing, load_scenario, to_toml
 from zflock.recording import open_recording
-from zflock.tools.launcher import Launch, client_config, start_router
 from zflock.zenoh_cli import open_session
 
 CLK = os.sysconf("SC_CLK_TCK")
@@ -99,7 +101,6 @@ def distributed(scn: Scenario, folder: Path, *, recorder: bool = True, timeout_s
     mcap = folder / "run.mcap"
     try:
         _router, endpoint = start_router(launch)
-        rtts = ping_pong(endpoint)
         common = [str(path), "--run", run, "-e", endpoint]
         if recorder:
             launch.start("recorder", ["record", *common, "--out", str(mcap)])
@@ -117,21 +118,33 @@ def distributed(scn: Scenario, folder: Path, *, recorder: bool = True, timeout_s
                 mem = [m for m in (_memory_kb(r.proc.pid) for r in robots) if m]
             time.sleep(0.5)
         launch.wait([c for c in launch.children if c.name == "recorder"], 60)
+        launch.wait(robots, 10)
+        # After the run, through its router, in a spawned process: this one starts children with
+        # preexec_fn, so it must never hold Zenoh's threads.
+        with multiprocessing.get_context("spawn").Pool(1) as pool:
+            rtts = pool.apply(ping_pong, (endpoint,))
     finally:
         launch.stop([c for c in launch.children if c.name != "router"])
         launch.stop([c for c in launch.children if c.name == "router"])
-    out = {"rtt": rtts, "cpu": cpu, "mem": mem}
+    ticks, wall = _world_wall(folder / "logs" / "world.log")
+    out = {"rtt": rtts, "cpu": cpu, "mem": mem, "ticks": ticks, "wall_s": wall, "elapsed_s": time.monotonic() - started}
     if recorder:
-        out.update(_from_recording(mcap, scn))
+        out.update(_from_recording(mcap))
     return out
 
 
-def _from_recording(mcap: Path, scn: Scenario) -> dict:
+def _world_wall(log: Path) -> tuple[int, float]:
+    """(ticks, wall s) of the tick loop from the world's 'done: N ticks in S s wall' line."""
+    for line in log.read_text(errors="replace").splitlines():
+        if "done: " in line and " s wall" in line:
+            head = line.split("done: ")[1]
+            return int(head.split(" ticks in ")[0]), float(head.split(" ticks in ")[1].split(" s wall")[0])
+    return 0, float("nan")
+
+
+def _from_recording(mcap: Path) -> dict:
     rec = open_recording(mcap)
     dec = protocol.decoder()
-    statuses = [m for _t, m in rec.decoded([keys.status(rec.info.run)])]
-    running = [m for m in statuses if m.state == "running"]
-    done = [m for m in statuses if m.state == "done"]
     rx_per_tick: dict[int, list[int]] = {}
     nb_per_tick: dict[int, list[int]] = {}
     health: dict[str, dict[str, int]] = {}
@@ -144,10 +157,7 @@ def _from_recording(mcap: Path, scn: Scenario) -> dict:
             nb_per_tick.setdefault(m.id, []).append(len(m.neighbours))
         elif isinstance(m, protocol.Health):
             health[m.node] = m.counters
-    wall = (done[0].wall_ns - running[0].wall_ns) * 1e-9 if running and done else float("nan")
     return {
-        "wall_s": wall,
-        "ticks": done[0].tick if done else 0,
         "rx": [float(np.mean(v)) for _i, v in sorted(rx_per_tick.items())],
         "nb": [float(np.mean(v)) for _i, v in sorted(nb_per_tick.items())],
         "health": health,
@@ -157,6 +167,7 @@ def _from_recording(mcap: Path, scn: Scenario) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m zflock.tools.bench_runtime", description=__doc__.split("\n")[0])
     ap.add_argument("--lockstep-duration", type=float, default=100.0, help="simulated s of the lockstep run (default 100: 10,000 ticks)")
+    ap.add_argument("--lever-duration", type=float, default=20.0, help="simulated s of each lever run (default 20)")
     ap.add_argument("--realtime-robots", type=int, default=50)
     ap.add_argument("--realtime-duration", type=float, default=20.0)
     args = ap.parse_args(argv)
@@ -182,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         by_kind[kind] = by_kind.get(kind, 0.0) + s
     by_kind["robot (each)"] /= free.robots
     total = sum(v for k, v in ls["cpu"].items())
-    rows.append(("  CPU per tick, all processes", f"{total / ticks * 1e6:.0f} us", f"{total / ls['wall_s']:.2f} cores busy"))
+    rows.append(("  CPU per tick, all processes", f"{total / ticks * 1e6:.0f} us", f"{total / ls['elapsed_s']:.2f} cores busy (start to end)"))
     for kind in ("robot (each)", "world", "router", "recorder"):
         rows.append((f"  CPU per tick, {kind}", f"{by_kind.get(kind, 0.0) / ticks * 1e6:.0f} us", ""))
     rx, nb = np.array(ls["rx"]), np.array(ls["nb"])
@@ -192,6 +203,18 @@ def main(argv: list[str] | None = None) -> int:
         rss = np.array([m[0] for m in ls["mem"]]) / 1024
         pss = np.array([m[1] for m in ls["mem"]]) / 1024
         rows.append(("memory per robot process", f"RSS {rss.mean():.1f} MB (max {rss.max():.1f})", f"PSS {pss.mean():.1f} MB (max {pss.max():.1f})"))
+
+    # Levers, each a shorter lockstep paper-free run: cell size / margin (deliveries vs
+    # re-subscriptions) and the recorder's share.
+    for label, cell, margin, rec in (("cells 2 m, margin 1 m", 2.0, 1.0, True), ("cells 8 m, margin 2 m", 8.0, 2.0, True),
+                                     ("default cells, no recorder", None, None, False)):
+        rt_ = msgspec.structs.replace(free.runtime, cell_size=cell or free.runtime.cell_size, subscribe_margin=margin or free.runtime.subscribe_margin)
+        v = msgspec.structs.replace(free, runtime=rt_, timing=Timing(dt=free.timing.dt, duration=args.lever_duration))
+        print(f"lever: {label} ...", file=sys.stderr)
+        r = distributed(v, base / label.replace(" ", "_").replace(",", ""), recorder=rec)
+        cpu = sum(r["cpu"].values()) / max(r["ticks"], 1) * 1e6
+        rx_txt = f"states rx/robot/tick {np.mean(r['rx']):.1f}" if rec else ""
+        rows.append((f"  lever: {label}, {r['ticks']} ticks", f"{r['ticks'] / r['wall_s']:.0f} ticks/s, {cpu:.0f} us CPU/tick", rx_txt))
 
     rt_scn = load_scenario("random", robots=args.realtime_robots)
     rt_scn = msgspec.structs.replace(
@@ -208,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     rows += [
         (f"realtime random, {rt_scn.robots} robots at {rt_scn.runtime.control_hz:g} Hz", f"{steps} control steps, {misses} missed",
          f"{met * 100:.2f} % deadlines met (target >= 99 %)"),
-        ("  CPU, all processes", f"{total / rt_scn.timing.duration:.2f} cores busy", ""),
+        ("  CPU, all processes", f"{total / rt['elapsed_s']:.2f} cores busy (start to end)", ""),
         ("  states received per robot per step", f"mean {rx.mean():.1f} (max {rx.max():.1f})", f"neighbours used {nb.mean():.1f}"),
     ]
     if rt["mem"]:

@@ -36,7 +36,14 @@ from tqdm import tqdm
 from zflock import keys, protocol
 from zflock.config import Scenario, Timing, load_scenario, parse_scenario, to_toml
 from zflock.errors import LaunchError, ProtocolError, ScenarioError
-from zflock.zenoh_cli import StopSignals, Stopped, add_zenoh_arguments, open_session, zenoh_config
+from zflock.zenoh_cli import (
+    Stopped,
+    StopSignals,
+    add_zenoh_arguments,
+    open_session,
+    probability,
+    zenoh_config,
+)
 
 ROUTER_UP_S = 15.0  # the router must accept connections within this
 STOP_WORLD_S = 10.0  # the world announces the end and waits for the robots (bounded by its own linger)
@@ -55,7 +62,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", metavar="ENDPOINT", help="join this running router instead of starting one")
     p.add_argument("--local-robots", type=int, metavar="K", help="start only robots 0..K-1 here (others join via --connect)")
     p.add_argument(
-        "--drop-states", type=float, default=0.0, metavar="P",
+        "--drop-states", type=probability, default=0.0, metavar="P",
         help="fault injection: every robot drops each received state message with probability P (seeded)",
     )
 
@@ -83,10 +90,13 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+_prctl = ctypes.CDLL("libc.so.6", use_errno=True).prctl  # resolved here: the child must not dlopen
+
+
 def _die_with_parent() -> None:
-    # Runs in the child between fork and exec: PR_SET_PDEATHSIG = 1. Children are all started
-    # before the launcher opens its Zenoh session, so no other thread exists at fork time.
-    ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)
+    # Runs in the child between fork and exec: PR_SET_PDEATHSIG = 1, a plain system call. The
+    # launcher starts every child before it opens its Zenoh session (no other thread yet).
+    _prctl(1, signal.SIGTERM)
 
 
 @dataclass
@@ -121,7 +131,7 @@ class Launch:
                 [sys.executable, "-m", "zflock.tools.cli", *argv],
                 stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
                 start_new_session=True,  # own process group: the terminal's Ctrl-C reaches only us
-                preexec_fn=_die_with_parent,
+                preexec_fn=_die_with_parent,  # noqa: PLW1509 - see _die_with_parent
             )
         child = Child(name, proc, log)
         self.children.append(child)
@@ -227,8 +237,6 @@ def run(args: argparse.Namespace) -> int:
     scn = effective_scenario(args)
     if args.local_robots is not None and not 0 <= args.local_robots <= scn.robots:
         raise ScenarioError(f"--local-robots {args.local_robots}: must be in 0..{scn.robots}")
-    if not 0.0 <= args.drop_states < 1.0:
-        raise ScenarioError(f"--drop-states {args.drop_states}: must be in [0, 1)")
     run_id = new_run_id(scn)
     folder = args.out / run_id
     try:

@@ -11,7 +11,14 @@ import threading
 
 import zenoh
 
-from zflock.zenoh_cli import DEFAULT_ROUTER, StopSignals, add_zenoh_arguments, open_session, setup_logging, zenoh_config
+from zflock.zenoh_cli import (
+    DEFAULT_ROUTER,
+    StopSignals,
+    add_zenoh_arguments,
+    open_session,
+    setup_logging,
+    zenoh_config,
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

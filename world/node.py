@@ -31,16 +31,27 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
-
-from zflock import keys, protocol
 from zflock.agent import control
 from zflock.agent.brain import agents_to_messages
-from zflock.config import Scenario, load_scenario
-from zflock.errors import ProtocolError
 from zflock.world.layouts import initial_state
 from zflock.world.neighbours import pairs_within
 from zflock.world.physics import State, apply_limits, rk4_step
-from zflock.zenoh_cli import DEFAULT_ROUTER, Drops, StopSignals, Stopped, Waker, add_zenoh_arguments, open_session, run_id, setup_logging, zenoh_config
+
+from zflock import keys, protocol
+from zflock.config import Scenario, load_scenario
+from zflock.errors import ProtocolError
+from zflock.zenoh_cli import (
+    DEFAULT_ROUTER,
+    Drops,
+    Stopped,
+    StopSignals,
+    Waker,
+    add_zenoh_arguments,
+    open_session,
+    run_id,
+    setup_logging,
+    zenoh_config,
+)
 
 WAKE = "wake"  # robot id chunk of the world's local wake-up key (never a number, so never a robot)
 STATUS_EVERY_S = 0.1  # progress status while running [wall s]
@@ -110,7 +121,7 @@ class World:
         self.realtime = scn.runtime.mode == "realtime"
         # Realtime integrates at world_hz; lockstep at the scenario's dt.
         self.dt = 1.0 / scn.runtime.world_hz if self.realtime else scn.timing.dt
-        self.ticks = int(round(scn.timing.duration / self.dt))
+        self.ticks = round(scn.timing.duration / self.dt)
         self.live = Liveness(self.n)
         self.tick = 0
         self.t_ns = 0

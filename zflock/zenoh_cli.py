@@ -22,7 +22,8 @@ import os
 import signal
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import zenoh
 
@@ -111,21 +112,18 @@ def _insert(conf: zenoh.Config, key: str, value: Any) -> None:
         raise ZenohConfigError(f"Zenoh configuration {key} = {value!r}: {exc}") from None
 
 
-def zenoh_argv(args: argparse.Namespace) -> list[str]:
-    """The flags that reproduce ``args``' Zenoh settings, for a child process (the launcher's)."""
-    out = ["-m", args.mode]
-    for e in args.connect or []:
-        out += ["-e", e]
-    for e in args.listen or []:
-        out += ["-l", e]
-    if args.config:
-        out += ["-c", args.config]
-    if args.multicast_scouting is not None:
-        out.append("--multicast-scouting" if args.multicast_scouting else "--no-multicast-scouting")
-    return out
-
-
 # --------------------------------------------------------------------------- node plumbing
+
+
+def probability(text: str) -> float:
+    """argparse type of a probability in [0, 1)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"{v} is not in [0, 1)")
+    return v
 
 
 def run_id(text: str) -> str:
@@ -203,12 +201,16 @@ class Drops:
         self.interval_s = interval_s
         self.counters: dict[str, int] = {}
         self._last_log: dict[str, float] = {}
+        self._lock = threading.Lock()  # callbacks count from Zenoh's threads too
 
     def count(self, reason: str, detail: str = "", n: int = 1) -> None:
-        self.counters[reason] = c = self.counters.get(reason, 0) + n
-        now = time.monotonic()
-        if now - self._last_log.get(reason, -1e9) >= self.interval_s:
-            self._last_log[reason] = now
+        with self._lock:
+            self.counters[reason] = c = self.counters.get(reason, 0) + n
+            now = time.monotonic()
+            due = now - self._last_log.get(reason, -1e9) >= self.interval_s
+            if due:
+                self._last_log[reason] = now
+        if due:
             self.log.warning("dropped (%s, %d so far)%s", reason, c, f": {detail}" if detail else "")
 
     def guard(self, fn: Callable[..., None], name: str) -> Callable[..., None]:
