@@ -35,7 +35,18 @@ class Message(Struct, tag_field="type", forbid_unknown_fields=False, kw_only=Tru
     t_ns: Nanos
 
 
-class Odometry(Message, tag="odom"):
+class _Kinematics(Message):
+    """The state of robot ``id`` at ``tick``: what the world knows and the robot broadcasts."""
+
+    id: RobotId
+    x: float
+    y: float
+    theta: float  # continuous, never wrapped [rad]
+    v: float
+    w: float
+
+
+class Odometry(_Kinematics, tag="odom"):
     """World -> robot ``id``: its own true state at ``tick`` (what its wheel odometry and IMU give).
 
     ``u``/``tau`` are the commands applied over the step that led here, after actuator limits;
@@ -43,12 +54,6 @@ class Odometry(Message, tag="odom"):
     tick were published on the robot's ``beta`` key just before this message.
     """
 
-    id: RobotId
-    x: float
-    y: float
-    theta: float
-    v: float
-    w: float
     u: float = 0.0
     tau: float = 0.0
     u_clipped: bool = False
@@ -56,15 +61,9 @@ class Odometry(Message, tag="odom"):
     beta_count: Annotated[int, Meta(ge=0, le=1000)] = 0
 
 
-class RobotState(Message, tag="state"):
+class RobotState(_Kinematics, tag="state"):
     """Robot ``id`` -> the robots in range: its state at ``tick``, on the key of its grid cell."""
 
-    id: RobotId
-    x: float
-    y: float
-    theta: float
-    v: float
-    w: float
     sent_ns: Nanos = 0  # wall clock at send, for message age at use
 
 
