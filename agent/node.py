@@ -235,11 +235,12 @@ class Robot:
             if msg.id == me or not key.endswith(f"/{msg.id}"):
                 self.drops.count("state_wrong_id", f"{key} carries id {msg.id}")
                 continue
-            self.rx_senders.append(msg.id)
-            self.rx_ticks.append(msg.tick)
-            self.rx_age.append(now_ns - msg.sent_ns)
             keep = not (self.drop_p and self.rng.random() < self.drop_p)
-            if not keep:
+            if keep:  # an injected drop is a lost message: it stays out of the rx log, as on a lossy radio
+                self.rx_senders.append(msg.id)
+                self.rx_ticks.append(msg.tick)
+                self.rx_age.append(now_ns - msg.sent_ns)
+            else:
                 self.drops.count("injected_drop")
             if self.realtime:
                 if msg.t_ns - self.t_ns > self.stale_ns:

@@ -29,7 +29,8 @@ def test_realtime_flock_meets_goals_with_30_percent_of_states_dropped(tmp_path):
     g, _run = zflock_run(path, tmp_path / "out", "--drop-states", "0.3")
     rx = sum(c.get("states_rx", 0) for n, c in g["health"].items() if n.startswith("robot"))
     dropped = sum(c.get("injected_drop", 0) for n, c in g["health"].items() if n.startswith("robot"))
-    assert rx > 0 and 0.25 < dropped / rx < 0.35, f"drop-states 0.3: {dropped} of {rx} states dropped"
+    # Dropped states never reach the rx log (they are lost, as on a radio): rx counts the kept ones.
+    assert rx > 0 and 0.25 < dropped / (rx + dropped) < 0.35, f"drop-states 0.3: {dropped} dropped, {rx} kept"
     assert not goals_failed(g), f"realtime paper-free 20 s, 30 % states dropped: {goals_failed(g)}"
 
 

@@ -323,10 +323,11 @@ def test_cli_records_to_a_fresh_run_directory(tmp_path):
     counts = {k: len(v) for k, v in read_recording(runs[0]).items()}
     assert counts["robot/*/odom"] == 100 * 15 and counts["robot/*/cmd"] == 100 * 15
     out = tmp_path / "mine"
-    p = zflock("sim", "paper-free", "--duration", "0.5", "--out", str(out), "--json", cwd=tmp_path)
-    assert p.returncode == 0 and json.loads(p.stdout)["recording"] == str(out / "run.mcap"), p.stderr
-    again = zflock("sim", "paper-free", "--duration", "0.5", "--out", str(out), cwd=tmp_path)
-    assert again.returncode == 2 and "exists" in again.stderr, again.stderr
+    first = zflock("sim", "paper-free", "--duration", "0.5", "--out", str(out), "--json", cwd=tmp_path)
+    again = zflock("sim", "paper-free", "--duration", "0.5", "--out", str(out), "--json", cwd=tmp_path)
+    paths = [Path(json.loads(p.stdout)["recording"]) for p in (first, again)]
+    assert first.returncode == again.returncode == 0, first.stderr + again.stderr
+    assert paths[0] != paths[1] and all(p.parent.parent == out and p.is_file() for p in paths), f"--out {out}: {paths}"
 
 
 @pytest.mark.parametrize(
@@ -334,7 +335,7 @@ def test_cli_records_to_a_fresh_run_directory(tmp_path):
     [
         (["nope"], "no scenario 'nope'"),
         (["paper-free", "--robots", "0"], "--robots"),
-        (["paper-free", "--duration", "-1"], "timing.duration"),
+        (["paper-free", "--duration", "-1"], "--duration"),
         (["paper-free", "--duration", "0.001"], "shorter than one tick"),
         (["paper-free", "--seed", "x"], "--seed"),
         (["paper-free", "--out", "d", "--no-record"], "not allowed"),

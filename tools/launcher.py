@@ -19,8 +19,6 @@ from __future__ import annotations
 import argparse
 import ctypes
 import os
-import re
-import secrets
 import signal
 import socket
 import subprocess
@@ -34,7 +32,7 @@ import zenoh
 from tqdm import tqdm
 
 from zflock import keys, protocol
-from zflock.config import Scenario, Timing, load_scenario, parse_scenario, to_toml
+from zflock.config import Scenario, load_scenario, to_toml
 from zflock.errors import LaunchError, ProtocolError, ScenarioError
 from zflock.zenoh_cli import (
     Stopped,
@@ -69,19 +67,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def effective_scenario(args: argparse.Namespace) -> Scenario:
     """The scenario with the command line's overrides, validated like a file."""
-    scn = load_scenario(args.scenario, seed=args.seed, robots=args.robots)
-    if args.mode is not None:
-        scn = msgspec.structs.replace(scn, runtime=msgspec.structs.replace(scn.runtime, mode=args.mode))
-    if args.duration is not None:
-        if not 0 < args.duration <= 1e6:
-            raise ScenarioError(f"--duration {args.duration}: must be in (0, 1e6] seconds")
-        scn = msgspec.structs.replace(scn, timing=Timing(dt=scn.timing.dt, duration=args.duration))
-    return parse_scenario(to_toml(scn), "command line")
-
-
-def new_run_id(scn: Scenario) -> str:
-    name = re.sub(r"[^A-Za-z0-9_.\-]", "-", scn.name)[:32] or "run"
-    return keys.check_run(f"{name}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}")
+    return load_scenario(args.scenario, seed=args.seed, robots=args.robots, duration=args.duration, mode=args.mode)
 
 
 def free_port() -> int:
@@ -237,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
     scn = effective_scenario(args)
     if args.local_robots is not None and not 0 <= args.local_robots <= scn.robots:
         raise ScenarioError(f"--local-robots {args.local_robots}: must be in 0..{scn.robots}")
-    run_id = new_run_id(scn)
+    run_id = keys.new_run_id(scn.name)
     folder = args.out / run_id
     try:
         launch = Launch(folder)

@@ -233,28 +233,46 @@ def parse_scenario(text: str, origin: str = "<string>") -> Scenario:
         raise ScenarioError(f"{origin}: not valid TOML: {exc}") from exc
 
 
-def with_overrides(scn: Scenario, *, seed: int | None = None, robots: int | None = None) -> Scenario:
-    """Apply the CLI's ``--seed``/``--robots``; re-validated like a file."""
+def with_overrides(
+    scn: Scenario,
+    *,
+    seed: int | None = None,
+    robots: int | None = None,
+    duration: float | None = None,
+    mode: str | None = None,
+) -> Scenario:
+    """Apply the command line's ``--seed``/``--robots``/``--duration``/``--mode``; re-validated like a file."""
+    replace = msgspec.structs.replace
     if seed is not None:
         if not 0 <= seed < 2**63:
             raise ScenarioError(f"--seed {seed}: must be in [0, 2**63)")
-        scn = msgspec.structs.replace(scn, seed=seed)
+        scn = replace(scn, seed=seed)
     if robots is not None:
         if isinstance(scn.init, ExplicitLayout):
             raise ScenarioError("--robots cannot change an explicit layout")
         if not 1 <= robots <= 1_000_000:
             raise ScenarioError(f"--robots {robots}: must be in [1, 1000000]")
         try:
-            scn = msgspec.structs.replace(scn, init=msgspec.structs.replace(scn.init, robots=robots))
+            scn = replace(scn, init=replace(scn.init, robots=robots))
         except ValueError as exc:  # __post_init__ checks, e.g. a leader id beyond the new count
             raise ScenarioError(f"--robots {robots}: {exc}") from exc
+    if duration is not None:
+        if not 0 < duration <= 1e6:
+            raise ScenarioError(f"--duration {duration}: must be in (0, 1e6] seconds")
+        scn = replace(scn, timing=replace(scn.timing, duration=duration))
+    if mode is not None:
+        scn = replace(scn, runtime=replace(scn.runtime, mode=mode))
     # Round-trip through the validator so overrides obey the same rules as files.
-    return parse_scenario(to_toml(scn), "overrides")
+    scn = parse_scenario(to_toml(scn), "command line")
+    if scn.ticks < 1:
+        raise ScenarioError(f"duration {scn.timing.duration} s is shorter than one tick (dt = {scn.timing.dt} s)")
+    return scn
 
 
-def load_scenario(name_or_path: str | Path, *, seed: int | None = None, robots: int | None = None) -> Scenario:
+def load_scenario(name_or_path: str | Path, **overrides: object) -> Scenario:
+    """A built-in or a file, with ``with_overrides`` applied (seed, robots, duration, mode)."""
     text, origin = scenario_text(name_or_path)
-    return with_overrides(parse_scenario(text, origin), seed=seed, robots=robots)
+    return with_overrides(parse_scenario(text, origin), **overrides)
 
 
 def to_toml(scn: Scenario) -> str:

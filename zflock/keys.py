@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import math
 import re
+import secrets
+import time
 
 ROOT = "zflock"
 _RUN_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
@@ -38,6 +40,12 @@ def check_run(run: str) -> str:
     if not _RUN_RE.match(run):
         raise ValueError(f"run id {run!r}: use 1-64 of A-Z a-z 0-9 _ . -")
     return run
+
+
+def new_run_id(name: str) -> str:
+    """A fresh run id ``<name>-<date>-<time>-<random>``: unique per run, one valid key chunk."""
+    safe = re.sub(r"[^A-Za-z0-9_.\-]+", "-", name).strip("-.")[:32] or "run"
+    return check_run(f"{safe}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}")
 
 
 def run_prefix(run: str) -> str:
