@@ -265,7 +265,7 @@ class World:
         zeros = np.zeros(n)
         u_app, tau_app = zeros.copy(), zeros.copy()
         clip_u = clip_tau = np.zeros(n, dtype=bool)
-        last_status = last_health = time.monotonic()
+        self._last_status = self._last_health = time.monotonic()
         self.status("running")
         for k in range(self.ticks):
             self.tick, self.t_ns = k, round(k * self.dt * 1e9)
@@ -295,16 +295,20 @@ class World:
                 cmds[msg.id] = msg
                 waiting.discard(msg.id)
             st, u_app, tau_app, clip_u, clip_tau = self._step(st, cmds)
-            self.counters["ticks"] += 1
-            now = time.monotonic()
-            if now - last_status >= STATUS_EVERY_S:
-                self.status("running")
-                last_status = now
-            if now - last_health >= HEALTH_EVERY_S:
-                self.health()
-                last_health = now
-            if stop.requested:
-                raise Stopped(stop.signum)
+            self._tick_done(stop)
+
+    def _tick_done(self, stop: StopSignals) -> None:
+        """End of a tick in either mode: count it, publish status and health now and then, honour a stop."""
+        self.counters["ticks"] += 1
+        now = time.monotonic()
+        if now - self._last_status >= STATUS_EVERY_S:
+            self.status("running")
+            self._last_status = now
+        if now - self._last_health >= HEALTH_EVERY_S:
+            self.health()
+            self._last_health = now
+        if stop.requested:
+            raise Stopped(stop.signum)
 
     def run_realtime(self, stop: StopSignals) -> None:
         scn, n = self.scn, self.n
@@ -316,7 +320,7 @@ class World:
         latest: dict[int, protocol.Command] = {}
         self.status("running")
         self._warm_up(st, period, latest)
-        t0 = last_status = last_health = time.monotonic()
+        t0 = self._last_status = self._last_health = time.monotonic()
         for k in range(self.ticks):
             self.tick, self.t_ns = k, round(k * self.dt * 1e9)
             delay = t0 + k * period - time.monotonic()
@@ -330,16 +334,7 @@ class World:
             self.publish_tick(st, u_app, tau_app, clip_u, clip_tau)
             self._latest_commands(latest)
             st, u_app, tau_app, clip_u, clip_tau = self._step(st, latest)
-            self.counters["ticks"] += 1
-            now = time.monotonic()
-            if now - last_status >= STATUS_EVERY_S:
-                self.status("running")
-                last_status = now
-            if now - last_health >= HEALTH_EVERY_S:
-                self.health()
-                last_health = now
-            if stop.requested:
-                raise Stopped(stop.signum)
+            self._tick_done(stop)
 
     def _latest_commands(self, latest: dict[int, protocol.Command]) -> None:
         while (sample := self.cmd_sub.try_recv()) is not None:
