@@ -343,7 +343,6 @@ class Robot:
         rt = self.scn.runtime
         period = 1.0 / (rt.control_hz * rt.time_scale)  # wall seconds
         odom: protocol.Odometry | None = None
-        published = -1
         seq = 0
         self.counters.update(deadline_misses=0, control_steps=0)
         release = time.monotonic()
@@ -358,9 +357,9 @@ class Robot:
                     odom = o
             if odom is not None:
                 self.tick, self.t_ns = odom.tick, odom.t_ns
-                if odom.tick != published:
-                    self.follow(odom)
-                    published = odom.tick
+                # A beacon every control step, even while the world's tick stands still (its warm-up
+                # holds t = 0): on a lossy radio a state sent once per tick may never arrive.
+                self.follow(odom)
                 self.drain_betas(odom.tick)
                 agents = self.agents_for(odom)
                 self.drain_states()
