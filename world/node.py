@@ -259,12 +259,14 @@ class World:
                 self.drops.count("cmd_before_start")
 
     # -- the two clocks
+    def _start_state(self) -> tuple[State, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """X_0 and, for its odometry, no command applied yet: u, tau zero and nothing clipped."""
+        n = self.n
+        no = np.zeros(n, dtype=bool)
+        return initial_state(self.scn), np.zeros(n), np.zeros(n), no, no
+
     def run_lockstep(self, stop: StopSignals) -> None:
-        scn, n = self.scn, self.n
-        st = initial_state(scn)
-        zeros = np.zeros(n)
-        u_app, tau_app = zeros.copy(), zeros.copy()
-        clip_u = clip_tau = np.zeros(n, dtype=bool)
+        st, u_app, tau_app, clip_u, clip_tau = self._start_state()
         self._last_status = self._last_health = time.monotonic()
         self.status("running")
         for k in range(self.ticks):
@@ -311,12 +313,8 @@ class World:
             raise Stopped(stop.signum)
 
     def run_realtime(self, stop: StopSignals) -> None:
-        scn, n = self.scn, self.n
-        st = initial_state(scn)
-        zeros = np.zeros(n)
-        u_app, tau_app = zeros.copy(), zeros.copy()
-        clip_u = clip_tau = np.zeros(n, dtype=bool)
-        period = self.dt / scn.runtime.time_scale  # wall seconds per step
+        st, u_app, tau_app, clip_u, clip_tau = self._start_state()
+        period = self.dt / self.scn.runtime.time_scale  # wall seconds per step
         latest: dict[int, protocol.Command] = {}
         self.status("running")
         self._warm_up(st, period, latest)
