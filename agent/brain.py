@@ -13,6 +13,7 @@ states (none at k = 0: at t = 0 nobody has heard from anybody yet).
 
 from __future__ import annotations
 
+import operator
 from typing import NamedTuple, Sequence
 
 import numpy as np
@@ -20,6 +21,9 @@ import numpy as np
 from zflock import protocol
 from zflock.agent import control
 from zflock.config import Scenario
+
+
+_by_id = operator.attrgetter("id")
 
 
 class Decision(NamedTuple):
@@ -83,32 +87,33 @@ class Brain:
     ) -> Decision:
         """Commands for ``odom`` from one state per neighbour (any order) and the sensed agents."""
         p = self.params
-        nbs = sorted((s for s in neighbours if s.id != self.id), key=lambda s: s.id)
-        ids = np.array([s.id for s in nbs], dtype=np.int64)
-        nb = np.array([[s.x, s.y, s.theta, s.v] for s in nbs], dtype=float).reshape(-1, 4)
-        q = np.array([[odom.x, odom.y]])
+        nbs = sorted((s for s in neighbours if s.id != self.id), key=_by_id)
+        nb = np.array([(s.x, s.y, s.theta, s.v) for s in nbs], dtype=float).reshape(-1, 4)  # (E0, 4)
+        q = np.array([[odom.x, odom.y]])  # (1, 2)
         d = q - nb[:, 0:2]
-        r = np.hypot(d[:, 0], d[:, 1])
-        in_range = r < p.R
-        was = np.array([i in self.edges for i in ids.tolist()], dtype=bool)
+        r = np.hypot(d[:, 0], d[:, 1])  # (E0,)
+        was = np.array([s.id in self.edges for s in nbs], dtype=bool)
         present = control.hysteresis_edges(was, r, np.full(r.shape, not self.started), p)
-        if in_range.any():
+        if not self.started and (r < p.R).any():
             self.started = True
-        self.edges = set(ids[present].tolist())
+        keep = present.tolist()
+        used = [s for s, k in zip(nbs, keep) if k]
+        self.edges = {s.id for s in used}
+        kept = nb[present]  # (E, 4)
 
         agents = sorted(agents, key=lambda g: g.obstacle)
         beta = agents_to_arrays(agents)
         t = odom.t_ns * 1e-9
-        e = int(present.sum())
+        e = len(used)
         cmd = control.commands(
             theta=np.array([odom.theta]),
             v=np.array([odom.v]),
             w=np.array([odom.w]),
             q=q,
             owner=np.zeros(e, dtype=np.int64),
-            q_nb=nb[present, 0:2],
-            theta_nb=nb[present, 2],
-            v_nb=nb[present, 3],
+            q_nb=kept[:, 0:2],
+            theta_nb=kept[:, 2],
+            v_nb=kept[:, 3],
             beta_owner=np.zeros(len(agents), dtype=np.int64),
             beta=beta,
             theta_r=p.theta_r + p.theta_r_rate * t,
@@ -117,7 +122,6 @@ class Brain:
             v_r=self.v_r,
             p=p,
         )
-        used = [s for s, keep in zip(nbs, present.tolist()) if keep]
         return Decision(
             float(cmd.u[0]),
             float(cmd.tau[0]),

@@ -38,7 +38,9 @@ def saturate(s: np.ndarray, L: float, M: float) -> np.ndarray:
     """
     s = np.asarray(s, dtype=float)
     if L >= M:
-        return np.clip(s, -M, M)
+        # maximum/minimum: the numbers of np.clip, without its Python-level wrapper, which costs
+        # more than the arithmetic on a robot's few-element arrays.
+        return np.minimum(np.maximum(s, -M), M)
     mag = np.abs(s)
     tail = L + (M - L) * np.tanh((mag - L) / (M - L))
     return np.where(mag <= L, s, np.sign(s) * tail)
@@ -67,11 +69,13 @@ def bump(p: LawParams) -> Bump:
 
 def _bump_kernel(x: np.ndarray) -> np.ndarray:
     """exp(-x^2/(1-x^2)) on |x| < 1, 0 elsewhere. x: any shape."""
+    x = np.asarray(x)
     inside = np.abs(x) < 1.0
-    out = np.zeros(np.shape(x))
+    out = np.zeros(x.shape)
     # Only the (usually few) points inside the bump pay for the exp: most edges sit in the dead zone.
-    xs = np.asarray(x)[inside]
-    out[inside] = np.exp(-(xs**2) / (1.0 - xs**2))
+    if inside.any():
+        xs = x[inside]
+        out[inside] = np.exp(-(xs**2) / (1.0 - xs**2))
     return out
 
 
@@ -264,23 +268,23 @@ def speed_law(
     """
     m = theta.shape[0]
     if nb_offset is None:
-        d = np.take(q, owner, axis=0) - q_nb  # take(axis=0): the same numbers as q[owner], much faster
+        d = q.take(owner, axis=0) - q_nb  # take(axis=0): the same numbers as q[owner], much faster
         nb_offset = (d[:, 0], d[:, 1], np.hypot(d[:, 0], d[:, 1]))
     dx, dy, r = nb_offset
-    per_edge = -saturate(np.take(v, owner) - v_nb, p.L1, p.M1)
+    per_edge = -saturate(v.take(owner) - v_nb, p.L1, p.M1)
     # Where phi = 0 the gradient term is exactly +-0 and the edge adds -sigma1 alone, so it is
     # computed on the live edges only (the dead zone holds most of them): the sums are the same.
     ph = phi(r, p, repulsive_only=repulsive_only)
     live = np.flatnonzero(ph)
     if live.size:
-        lo = np.take(owner, live)
-        scale = np.take(ph, live) / np.take(r, live)  # phi != 0 only at r > r0 > 0
-        gx, gy = np.take(dx, live) * scale, np.take(dy, live) * scale
+        lo = owner.take(live)
+        scale = ph.take(live) / r.take(live)  # phi != 0 only at r > r0 > 0
+        gx, gy = dx.take(live) * scale, dy.take(live) * scale
         # Trigonometry per robot or per edge, whichever is fewer: the same numbers either way.
         if live.size >= m:
-            cos, sin = np.take(np.cos(theta), lo), np.take(np.sin(theta), lo)
+            cos, sin = np.cos(theta).take(lo), np.sin(theta).take(lo)
         else:
-            th = np.take(theta, lo)
+            th = theta.take(lo)
             cos, sin = np.cos(th), np.sin(th)
         along = gx * cos + gy * sin
         per_edge[live] = -along + per_edge[live]  # = -along - sigma1, as in the law
@@ -299,7 +303,7 @@ def heading_law(
 ) -> np.ndarray:
     """Heading law tau_i = theta_r'' - sigma2(theta_i' - theta_r') - k/(n_i+1) [(n_i+1) theta_i - sum theta_j - theta_r] (eq. tauidesign).
 
-    theta, w, theta_r, theta_r_dot, theta_r_ddot: (M,); owner (E,), theta_nb (E,) -> (M,).
+    theta, w: (M,); theta_r, theta_r_dot, theta_r_ddot: (M,) or scalars; owner (E,), theta_nb (E,) -> (M,).
     n_i is the robot's neighbour count (robots only; obstacle agents enter through theta_r).
     """
     m = theta.shape[0]
@@ -354,6 +358,13 @@ def commands(
     """
     m = theta.shape[0]
     u = speed_law(theta, v, q, owner, q_nb, v_nb, p, nb_offset=nb_offset)
+    if beta_owner.size == 0:
+        # Nobody senses an obstacle (the common case): the general branch below with every
+        # obstacle sum empty, to the bit (+0.0 turns a -0.0 into +0.0 as adding the empty sum does).
+        sensing = np.zeros(m, dtype=bool)
+        u = np.where(is_leader, leader_law(v, v_r, p), u + 0.0)
+        tau = heading_law(theta, w, owner, theta_nb, theta_r, theta_r_rate, 0.0, p)
+        return Commands(u, tau, sensing, np.full(m, float(theta_r)))
     u_obs = speed_law(theta, v, q, beta_owner, beta.q, beta.v, p, repulsive_only=True)
     n_obs = np.bincount(beta_owner, minlength=m)
     sensing = n_obs > 0

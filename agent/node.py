@@ -50,6 +50,7 @@ from zflock.zenoh_cli import (
     probability,
     run_id,
     setup_logging,
+    tick_congestion,
     zenoh_config,
 )
 
@@ -91,10 +92,10 @@ class Robot:
         self.stale_ns = round(rt.stale_after * 1e9)  # simulated
         self.drop_p = drop_states
         self.rng = random.Random(f"zflock-drop:{scn.seed}:{rid}")
-        block = zenoh.CongestionControl.BLOCK
+        self.congestion = tick_congestion(rt.mode)
         remote = zenoh.Locality.REMOTE
-        self.cmd_pub = session.declare_publisher(keys.cmd(run, rid), congestion_control=block, allowed_destination=remote)
-        self.rx_pub = session.declare_publisher(keys.rx(run, rid), congestion_control=block, allowed_destination=remote)
+        self.cmd_pub = session.declare_publisher(keys.cmd(run, rid), congestion_control=self.congestion, allowed_destination=remote)
+        self.rx_pub = session.declare_publisher(keys.rx(run, rid), congestion_control=self.congestion, allowed_destination=remote)
         self.health_pub = session.declare_publisher(keys.health(run, f"robot{rid}"), allowed_destination=remote)
         self.state_pub: zenoh.Publisher | None = None
         self.state_cell: keys.Cell | None = None
@@ -168,7 +169,7 @@ class Robot:
                 self.state_pub.undeclare()
             self.state_pub = self.s.declare_publisher(
                 keys.state(self.run, cell, self.id),
-                congestion_control=zenoh.CongestionControl.BLOCK,
+                congestion_control=self.congestion,
                 allowed_destination=zenoh.Locality.REMOTE,  # we subscribe to our own cell
             )
             self.state_cell = cell
@@ -286,7 +287,11 @@ class Robot:
     def health(self) -> None:
         msg = protocol.Health(
             run=self.run, tick=self.tick, t_ns=self.t_ns, node=f"robot{self.id}",
-            counters={**self.counters, "cells": len(self.cells), **self.drops.counters},
+            counters={
+                **self.counters, "cells": len(self.cells), **self.drops.counters,
+                # CPU so far [ms]: the whole process, and the main thread alone (the rest is Zenoh's threads)
+                "cpu_ms": round(time.process_time() * 1e3), "cpu_main_ms": round(time.thread_time() * 1e3),
+            },
         )
         self.health_pub.put(protocol.encode(msg))
 
@@ -377,7 +382,8 @@ class Robot:
             now = time.monotonic()
             if now > release:  # finished after the next release: missed, skip what is past
                 missed = int((now - release) // period) + 1
-                self.counters["deadline_misses"] += missed
+                if odom is not None:  # idle steps before the world's first odometry are nobody's deadline
+                    self.counters["deadline_misses"] += missed
                 release += (missed - 1) * period
             if now - last_health >= HEALTH_EVERY_S:
                 self.health()

@@ -21,6 +21,7 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
+from zflock.tools.launcher import ROBOT_NICE
 from zflock.world.sim import simulate
 
 from zflock import keys, protocol
@@ -126,6 +127,10 @@ def cmdline(pid: int) -> list[str]:
         return []
 
 
+def nice_of(pid: int) -> int:
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])
+
+
 def alive(pid: int) -> bool:
     """Running (a zombie is dead: it only waits for its parent to reap it)."""
     try:
@@ -218,6 +223,24 @@ def test_realtime_full_length_meets_goals(tmp_path, name):
     assert not goals_failed(g), f"{name} realtime: {goals_failed(g)}"
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_realtime_oversubscribed_machine_degrades_without_collapse(tmp_path):
+    """50 robot processes at 50 Hz oversubscribe 2 cores. With BLOCK congestion control a starved
+    robot once stalled the router's reading of the world's link until Zenoh closed it after 5 s:
+    the world 'lost' every robot, the robots saw 'world gone' and quit while the world ran on.
+    Realtime traffic DROPs, so the run must end as a run: done, every robot told so, no link closed."""
+    path = write_scenario(tmp_path / "rt50.toml", load_scenario("random", robots=50), duration=20.0, mode="realtime")
+    g, run = zflock_run(path, tmp_path / "out", timeout_s=900)
+    assert g["recording"]["status"]["state"] == "done", g["recording"]["status"]
+    world_log = (run / "logs" / "world.log").read_text(errors="replace")
+    assert "Closing transport" not in world_log, f"the world lost its Zenoh link:\n{world_log[-3000:]}"
+    ends = {i: next((line for line in (run / "logs" / f"robot{i}.log").read_text(errors="replace").splitlines() if "exit at" in line), "")
+            for i in range(50)}
+    wrong = {i: e[-200:] for i, e in ends.items() if "world done" not in e}
+    assert not wrong, f"robots that did not end on the world's 'done': {wrong}"
+
+
 # --------------------------------------------------------------------------- range limiting
 
 
@@ -257,6 +280,8 @@ def test_killed_robot_is_noticed_the_rest_go_on_it_rejoins_and_ctrl_c_cleans_up(
         argv = cmdline(world)
         run_id, endpoint, scenario = argv[argv.index("--run") + 1], argv[argv.index("-e") + 1], argv[argv.index("world") + 1]
         kids = children_of(launcher.pid)
+        nices = {" ".join(cmdline(p)[3:5]): nice_of(p) for p in kids}
+        assert all((v == ROBOT_NICE) == k.startswith("agent") for k, v in nices.items()), f"niceness by process: {nices}"
         victim = next(p for p in kids if "agent" in cmdline(p) and cmdline(p)[cmdline(p).index("--id") + 1] == "2")
         conf = zenoh.Config()
         for k, v in (("mode", '"client"'), ("connect/endpoints", f'["{endpoint}"]'), ("scouting/multicast/enabled", "false")):

@@ -104,9 +104,10 @@ def distributed(scn: Scenario, folder: Path, *, recorder: bool = True, timeout_s
         common = [str(path), "--run", run, "-e", endpoint]
         if recorder:
             launch.start("recorder", ["record", *common, "--out", str(mcap)])
-        robots = [launch.start(f"robot{i}", ["agent", *common, "--id", str(i)]) for i in range(scn.robots)]
+        robots = [launch.start(f"robot{i}", ["agent", *common, "--id", str(i)], robot=True) for i in range(scn.robots)]
         world = launch.start("world", ["world", *common] + ([] if recorder else ["--no-recorder"]))
         cpu: dict[str, float] = {}
+        cpu0: dict[str, float] | None = None  # at the world's start: process start-up is not the run's cost
         mem: list[tuple[int, int]] = []
         started = time.monotonic()
         while world.alive() and time.monotonic() - started < timeout_s:
@@ -114,9 +115,13 @@ def distributed(scn: Scenario, folder: Path, *, recorder: bool = True, timeout_s
                 v = _cpu_s(c.proc.pid)
                 if v is not None:
                     cpu[c.name] = v
-            if not mem and time.monotonic() - started > 8:  # mid-run: every robot has its session and cells
+            if cpu0 is None and "start: " in world.log.read_text(errors="replace"):
+                cpu0, started = dict(cpu), time.monotonic()
+            if cpu0 is not None and not mem and time.monotonic() - started > 3:  # mid-run: every robot has its session and cells
                 mem = [m for m in (_memory_kb(r.proc.pid) for r in robots) if m]
-            time.sleep(0.5)
+            time.sleep(0.2)
+        cpu = {k: v - (cpu0 or {}).get(k, 0.0) for k, v in cpu.items()}
+        elapsed = time.monotonic() - started
         launch.wait([c for c in launch.children if c.name == "recorder"], 60)
         launch.wait(robots, 10)
         # After the run, through its router, in a spawned process: this one starts children with
@@ -127,7 +132,7 @@ def distributed(scn: Scenario, folder: Path, *, recorder: bool = True, timeout_s
         launch.stop([c for c in launch.children if c.name != "router"])
         launch.stop([c for c in launch.children if c.name == "router"])
     ticks, wall = _world_wall(folder / "logs" / "world.log")
-    out = {"rtt": rtts, "cpu": cpu, "mem": mem, "ticks": ticks, "wall_s": wall, "elapsed_s": time.monotonic() - started}
+    out = {"rtt": rtts, "cpu": cpu, "mem": mem, "ticks": ticks, "wall_s": wall, "elapsed_s": elapsed}
     if recorder:
         out.update(_from_recording(mcap))
     return out
@@ -170,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lever-duration", type=float, default=20.0, help="simulated s of each lever run (default 20)")
     ap.add_argument("--realtime-robots", type=int, default=50)
     ap.add_argument("--realtime-duration", type=float, default=20.0)
+    ap.add_argument("--parts", type=_parts, default=PARTS, metavar="P,P",
+                    help=f"comma-separated parts to run, of {','.join(PARTS)} (default all)")
     args = ap.parse_args(argv)
     base = Path(tempfile.mkdtemp(prefix="zflock-bench-"))
     load0 = os.getloadavg()[0]
@@ -177,6 +184,33 @@ def main(argv: list[str] | None = None) -> int:
 
     free = load_scenario("paper-free")
     free = msgspec.structs.replace(free, timing=Timing(dt=free.timing.dt, duration=args.lockstep_duration))
+    if "lockstep" in args.parts:
+        rows += _lockstep(free, base)
+    if "levers" in args.parts:
+        rows += _levers(free, base, args.lever_duration)
+    if "realtime" in args.parts:
+        rows += _realtime(base, args.realtime_robots, args.realtime_duration)
+
+    w = [max(len(r[i]) for r in rows) for i in range(3)]
+    print(f"zflock runtime benchmark ({os.cpu_count()} cores, load before start {load0:.2f}); runs in {base}")
+    for r in rows:
+        print(f"  {r[0]:<{w[0]}}  {r[1]:<{w[1]}}  {r[2]}")
+    return 0
+
+
+PARTS = ("lockstep", "levers", "realtime")
+
+
+def _parts(text: str) -> tuple[str, ...]:
+    parts = tuple(p.strip() for p in text.split(",") if p.strip())
+    bad = [p for p in parts if p not in PARTS]
+    if bad or not parts:
+        raise argparse.ArgumentTypeError(f"unknown part(s) {bad or text!r}; choose from {', '.join(PARTS)}")
+    return parts
+
+
+def _lockstep(free: Scenario, base: Path) -> list[tuple[str, str, str]]:
+    rows: list[tuple[str, str, str]] = []
     print(f"lockstep: paper-free, {free.robots} robots, {free.ticks} ticks ...", file=sys.stderr)
     ls = distributed(free, base / "lockstep")
     rtt = np.array(ls["rtt"]) * 1e6
@@ -187,15 +221,10 @@ def main(argv: list[str] | None = None) -> int:
         (f"lockstep paper-free, {free.robots} robots, {ls['ticks']} ticks", f"{ls['wall_s']:.1f} s wall", f"{tps:.0f} ticks/s (target >= 500)"),
     ]
     ticks = max(ls["ticks"], 1)
-    by_kind: dict[str, float] = {}
-    for name, s in ls["cpu"].items():
-        kind = "robot (each)" if name.startswith("robot") else name
-        by_kind[kind] = by_kind.get(kind, 0.0) + s
-    by_kind["robot (each)"] /= free.robots
-    total = sum(v for k, v in ls["cpu"].items())
-    rows.append(("  CPU per tick, all processes", f"{total / ticks * 1e6:.0f} us", f"{total / ls['elapsed_s']:.2f} cores busy (start to end)"))
-    for kind in ("robot (each)", "world", "router", "recorder"):
-        rows.append((f"  CPU per tick, {kind}", f"{by_kind.get(kind, 0.0) / ticks * 1e6:.0f} us", ""))
+    total = sum(ls["cpu"].values())
+    rows.append(("  CPU per tick, all processes", f"{total / ticks * 1e6:.0f} us", f"{total / ls['elapsed_s']:.2f} cores busy (world start to end)"))
+    for kind, cpu_s in _cpu_by_kind(ls["cpu"], free.robots).items():
+        rows.append((f"  CPU per tick, {kind}", f"{cpu_s / ticks * 1e6:.0f} us", ""))
     rx, nb = np.array(ls["rx"]), np.array(ls["nb"])
     rows.append(("  states received per robot per tick", f"mean {rx.mean():.1f} (min {rx.min():.1f}, max {rx.max():.1f})",
                  f"neighbours used {nb.mean():.1f}; {rx.sum() / max(nb.sum(), 1e-9):.2f}x"))
@@ -203,25 +232,43 @@ def main(argv: list[str] | None = None) -> int:
         rss = np.array([m[0] for m in ls["mem"]]) / 1024
         pss = np.array([m[1] for m in ls["mem"]]) / 1024
         rows.append(("memory per robot process", f"RSS {rss.mean():.1f} MB (max {rss.max():.1f})", f"PSS {pss.mean():.1f} MB (max {pss.max():.1f})"))
+    return rows
 
+
+def _cpu_by_kind(cpu: dict[str, float], robots: int) -> dict[str, float]:
+    """CPU seconds by process kind; robots as the mean of one robot process."""
+    by_kind = {"robot (each)": 0.0, "world": 0.0, "router": 0.0, "recorder": 0.0}
+    for name, s in cpu.items():
+        kind = "robot (each)" if name.startswith("robot") else name
+        by_kind[kind] = by_kind.get(kind, 0.0) + s
+    by_kind["robot (each)"] /= max(robots, 1)
+    return by_kind
+
+
+def _levers(free: Scenario, base: Path, duration: float) -> list[tuple[str, str, str]]:
+    rows: list[tuple[str, str, str]] = []
     # Levers, each a shorter lockstep paper-free run: cell size / margin (deliveries vs
     # re-subscriptions) and the recorder's share.
     for label, cell, margin, rec in (("cells 2 m, margin 1 m", 2.0, 1.0, True), ("cells 8 m, margin 2 m", 8.0, 2.0, True),
                                      ("default cells, no recorder", None, None, False)):
         rt_ = msgspec.structs.replace(free.runtime, cell_size=cell or free.runtime.cell_size, subscribe_margin=margin or free.runtime.subscribe_margin)
-        v = msgspec.structs.replace(free, runtime=rt_, timing=Timing(dt=free.timing.dt, duration=args.lever_duration))
+        v = msgspec.structs.replace(free, runtime=rt_, timing=Timing(dt=free.timing.dt, duration=duration))
         print(f"lever: {label} ...", file=sys.stderr)
         r = distributed(v, base / label.replace(" ", "_").replace(",", ""), recorder=rec)
         cpu = sum(r["cpu"].values()) / max(r["ticks"], 1) * 1e6
         rx_txt = f"states rx/robot/tick {np.mean(r['rx']):.1f}" if rec else ""
         rows.append((f"  lever: {label}, {r['ticks']} ticks", f"{r['ticks'] / r['wall_s']:.0f} ticks/s, {cpu:.0f} us CPU/tick", rx_txt))
+    return rows
 
-    rt_scn = load_scenario("random", robots=args.realtime_robots)
+
+def _realtime(base: Path, robots: int, duration: float) -> list[tuple[str, str, str]]:
+    rows: list[tuple[str, str, str]] = []
+    rt_scn = load_scenario("random", robots=robots)
     rt_scn = msgspec.structs.replace(
-        rt_scn, timing=Timing(dt=rt_scn.timing.dt, duration=args.realtime_duration),
+        rt_scn, timing=Timing(dt=rt_scn.timing.dt, duration=duration),
         runtime=msgspec.structs.replace(rt_scn.runtime, mode="realtime"),
     )
-    print(f"realtime: random, {rt_scn.robots} robots at {rt_scn.runtime.control_hz:g} Hz, {args.realtime_duration:g} s ...", file=sys.stderr)
+    print(f"realtime: random, {rt_scn.robots} robots at {rt_scn.runtime.control_hz:g} Hz, {duration:g} s ...", file=sys.stderr)
     rt = distributed(rt_scn, base / "realtime")
     steps = sum(c.get("control_steps", 0) for n, c in rt["health"].items() if n.startswith("robot"))
     misses = sum(c.get("deadline_misses", 0) for n, c in rt["health"].items() if n.startswith("robot"))
@@ -231,19 +278,16 @@ def main(argv: list[str] | None = None) -> int:
     rows += [
         (f"realtime random, {rt_scn.robots} robots at {rt_scn.runtime.control_hz:g} Hz", f"{steps} control steps, {misses} missed",
          f"{met * 100:.2f} % deadlines met (target >= 99 %)"),
-        ("  CPU, all processes", f"{total / rt['elapsed_s']:.2f} cores busy (start to end)", ""),
+        ("  CPU, all processes", f"{total / rt['elapsed_s']:.2f} cores busy (world start to end)", ""),
+        *((f"  CPU per control step, {kind}", f"{cpu_s / max(steps, 1) * 1e6 * (rt_scn.robots if kind.startswith('robot') else 1):.0f} us", "")
+          for kind, cpu_s in _cpu_by_kind(rt["cpu"], rt_scn.robots).items()),
         ("  states received per robot per step", f"mean {rx.mean():.1f} (max {rx.max():.1f})", f"neighbours used {nb.mean():.1f}"),
     ]
     if rt["mem"]:
         rss = np.array([m[0] for m in rt["mem"]]) / 1024
         pss = np.array([m[1] for m in rt["mem"]]) / 1024
         rows.append(("  memory per robot process", f"RSS {rss.mean():.1f} MB", f"PSS {pss.mean():.1f} MB"))
-
-    w = [max(len(r[i]) for r in rows) for i in range(3)]
-    print(f"zflock runtime benchmark ({os.cpu_count()} cores, load before start {load0:.2f}); runs in {base}")
-    for r in rows:
-        print(f"  {r[0]:<{w[0]}}  {r[1]:<{w[1]}}  {r[2]}")
-    return 0
+    return rows
 
 
 if __name__ == "__main__":

@@ -85,6 +85,18 @@ def _die_with_parent() -> None:
     _prctl(1, signal.SIGTERM)
 
 
+# Robots run at this niceness on the shared machine: when their CPUs oversubscribe the cores the
+# router (the radio), the world (the clock) and the recorder must still run, or a starved router
+# leaves Zenoh links congested for the 5 s after which Zenoh closes them and the run falls apart.
+# Raising one's own niceness needs no privilege; on real robots each has its own CPU.
+ROBOT_NICE = 10
+
+
+def _robot_preexec() -> None:
+    _die_with_parent()
+    os.nice(ROBOT_NICE)
+
+
 @dataclass
 class Child:
     name: str
@@ -110,14 +122,15 @@ class Launch:
         self.logs.mkdir(parents=True)
         self.children: list[Child] = []
 
-    def start(self, name: str, argv: list[str]) -> Child:
+    def start(self, name: str, argv: list[str], *, robot: bool = False) -> Child:
+        """Start ``zflock ARGV`` as its own process group, output to logs/NAME.log; ``robot`` sets ROBOT_NICE."""
         log = self.logs / f"{name}.log"
         with open(log, "wb") as f:
             proc = subprocess.Popen(
                 [sys.executable, "-m", "zflock.tools.cli", *argv],
                 stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
                 start_new_session=True,  # own process group: the terminal's Ctrl-C reaches only us
-                preexec_fn=_die_with_parent,  # noqa: PLW1509 - see _die_with_parent
+                preexec_fn=_robot_preexec if robot else _die_with_parent,  # noqa: PLW1509 - see _die_with_parent
             )
         child = Child(name, proc, log)
         self.children.append(child)
@@ -245,7 +258,7 @@ def run(args: argparse.Namespace) -> int:
         recorder = launch.start("recorder", ["record", *common, "--out", str(mcap)])
         local = scn.robots if args.local_robots is None else args.local_robots
         drop = ["--drop-states", repr(args.drop_states)] if args.drop_states else []
-        robots = [launch.start(f"robot{i}", ["agent", *common, "--id", str(i), *drop]) for i in range(local)]
+        robots = [launch.start(f"robot{i}", ["agent", *common, "--id", str(i), *drop], robot=True) for i in range(local)]
         world = launch.start("world", ["world", *common])
         print(f"zflock run: {run_id}: {scn.name}, {scn.robots} robots, {scn.runtime.mode}, {scn.timing.duration:g} s -> {folder}", file=sys.stderr)
         if local < scn.robots:

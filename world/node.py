@@ -50,6 +50,7 @@ from zflock.zenoh_cli import (
     open_session,
     run_id,
     setup_logging,
+    tick_congestion,
     zenoh_config,
 )
 
@@ -125,11 +126,13 @@ class World:
         self.live = Liveness(self.n)
         self.tick = 0
         self.t_ns = 0
-        block = zenoh.CongestionControl.BLOCK
-        self.odom_pub = [session.declare_publisher(keys.odom(run, i), congestion_control=block) for i in range(self.n)]
-        self.beta_pub = [session.declare_publisher(keys.beta(run, i), congestion_control=block) for i in range(self.n)]
-        self.graph_pub = session.declare_publisher(keys.graph(run), congestion_control=block)
-        self.status_pub = session.declare_publisher(keys.status(run), congestion_control=block)
+        cc = tick_congestion(scn.runtime.mode)
+        self.odom_pub = [session.declare_publisher(keys.odom(run, i), congestion_control=cc) for i in range(self.n)]
+        self.beta_pub = [session.declare_publisher(keys.beta(run, i), congestion_control=cc) for i in range(self.n)]
+        self.graph_pub = session.declare_publisher(keys.graph(run), congestion_control=cc)
+        # Status too: it is re-published every STATUS_EVERY_S and the end until the robots leave, and in
+        # realtime one BLOCK message to a starved robot stalls the router's reading of our link.
+        self.status_pub = session.declare_publisher(keys.status(run), congestion_control=cc)
         self.health_pub = session.declare_publisher(keys.health(run, "world"))
         self.waker = Waker(session, keys.cmd(run, WAKE))
         self.cmd_sub = session.declare_subscriber(keys.cmd(run, "*"), zenoh.handlers.FifoChannel(65536))
@@ -414,6 +417,7 @@ def main(conf: zenoh.Config, args: argparse.Namespace, stop: StopSignals) -> int
             if not world.wait_for_start(stop, not args.no_recorder, args.start_timeout):
                 world.finish("aborted", "start timeout")
                 return 1
+            log.info("start: %d robots alive", len(world.live.robots))
             t0 = time.perf_counter()
             (world.run_realtime if world.realtime else world.run_lockstep)(stop)
             wall = time.perf_counter() - t0

@@ -98,7 +98,12 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
 
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:
-    """``zenoh.open`` with a clear error (e.g. a client whose router is not up yet)."""
+    """``zenoh.open`` with a clear error (e.g. a client whose router is not up yet).
+
+    Zenoh's own warnings (a link closed for congestion, a lease expired) go to the node's log;
+    RUST_LOG overrides the level.
+    """
+    zenoh.init_log_from_env_or("warn")
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
@@ -113,6 +118,17 @@ def _insert(conf: zenoh.Config, key: str, value: Any) -> None:
 
 
 # --------------------------------------------------------------------------- node plumbing
+
+
+def tick_congestion(mode: str) -> zenoh.CongestionControl:
+    """Congestion control of the run's data (odom, beta, state, cmd, rx, graph, status) in a run of ``mode``.
+
+    Lockstep BLOCKs: nothing may be lost, and a slow receiver slowing everyone is what lockstep
+    means. Realtime DROPs, as a radio would: with BLOCK one starved robot fills the router's queue
+    towards it, the router stops reading the world's link, and after 5 s of that Zenoh closes the
+    world's transport (seen with 50 robots on 2 cores); a stale sample is worth nothing there.
+    """
+    return zenoh.CongestionControl.BLOCK if mode == "lockstep" else zenoh.CongestionControl.DROP
 
 
 def probability(text: str) -> float:
