@@ -105,10 +105,11 @@ class Brain:
         beta = agents_to_arrays(agents)
         t = odom.t_ns * 1e-9
         e = len(used)
+        own = np.array([odom.theta, odom.v, odom.w])
         cmd = control.commands(
-            theta=np.array([odom.theta]),
-            v=np.array([odom.v]),
-            w=np.array([odom.w]),
+            theta=own[0:1],
+            v=own[1:2],
+            w=own[2:3],
             q=q,
             owner=np.zeros(e, dtype=np.int64),
             q_nb=kept[:, 0:2],

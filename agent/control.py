@@ -96,10 +96,13 @@ def phi(r: np.ndarray, p: LawParams, *, repulsive_only: bool = False) -> np.ndar
     """
     b = bump(p)
     r = np.asarray(r, dtype=float)
-    out = b.p1 * _bump_kernel((r - b.s0) / b.h1)
-    if not repulsive_only:
-        out = out + b.p2 * _bump_kernel((r - b.s1) / b.h2)
-    return out
+    if repulsive_only:
+        return b.p1 * _bump_kernel((r - b.s0) / b.h1)
+    # The supports (r0, a) and (A, R0) are disjoint: one kernel call, on the bump each r can be in
+    # (the same numbers as the sum of both bumps, with half the numpy calls).
+    near = r < 0.5 * (p.a + p.A)
+    x = np.where(near, (r - b.s0) / b.h1, (r - b.s1) / b.h2)
+    return np.where(near, b.p1, b.p2) * _bump_kernel(x)
 
 
 def phi_max(p: LawParams) -> float:
@@ -173,7 +176,7 @@ def hysteresis_edges(was_edge: np.ndarray, r: np.ndarray, initial: np.ndarray, p
     """
     R = p.R
     later = (r < R - p.eps2) | (was_edge & (r < R))
-    if not np.any(initial):  # the common case once every robot's graph has started
+    if not initial.any():  # the common case once every robot's graph has started
         return later
     rule1 = (r > p.eps1) & (r < R - p.eps2)
     return np.where(initial, rule1, later)
@@ -275,7 +278,7 @@ def speed_law(
     # Where phi = 0 the gradient term is exactly +-0 and the edge adds -sigma1 alone, so it is
     # computed on the live edges only (the dead zone holds most of them): the sums are the same.
     ph = phi(r, p, repulsive_only=repulsive_only)
-    live = np.flatnonzero(ph)
+    live = ph.nonzero()[0]  # ph is (E,): the method skips flatnonzero's Python wrapper
     if live.size:
         lo = owner.take(live)
         scale = ph.take(live) / r.take(live)  # phi != 0 only at r > r0 > 0
@@ -307,10 +310,10 @@ def heading_law(
     n_i is the robot's neighbour count (robots only; obstacle agents enter through theta_r).
     """
     m = theta.shape[0]
-    n = np.bincount(owner, minlength=m).astype(float)
+    n1 = np.bincount(owner, minlength=m) + 1.0  # n_i + 1
     sum_nb = np.bincount(owner, weights=theta_nb, minlength=m)
-    consensus = (n + 1.0) * theta - sum_nb - theta_r
-    return theta_r_ddot - saturate(w - theta_r_dot, p.L2, p.M2) - p.k_theta / (n + 1.0) * consensus
+    consensus = n1 * theta - sum_nb - theta_r
+    return theta_r_ddot - saturate(w - theta_r_dot, p.L2, p.M2) - p.k_theta / n1 * consensus
 
 
 def leader_law(v: np.ndarray, v_r: float, p: LawParams) -> np.ndarray:
@@ -381,10 +384,17 @@ def commands(
     return Commands(u, tau, sensing, ref)
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+_NO_AGENTS = ProjectionAgents(*(_read_only(np.zeros(shape)) for shape in ((0, 2), (0, 2), 0, 0, 0, 0, 0)))
+
+
 def empty_agents() -> ProjectionAgents:
-    z = np.zeros(0)
-    z2 = np.zeros((0, 2))
-    return ProjectionAgents(z2, z2, z, z, z, z, z)
+    """No projection agents (B = 0); read-only, so one shared set serves every caller."""
+    return _NO_AGENTS
 
 
 # --------------------------------------------------------------------------- bounds and energy
