@@ -325,7 +325,9 @@ def test_cli_records_to_a_fresh_run_directory(tmp_path):
     out = tmp_path / "mine"
     first = zflock("sim", "paper-free", "--duration", "0.5", "--out", str(out), "--json", cwd=tmp_path)
     again = zflock("sim", "paper-free", "--duration", "0.5", "--out", str(out), "--json", cwd=tmp_path)
-    paths = [Path(json.loads(p.stdout)["recording"]) for p in (first, again)]
+    recs = [json.loads(p.stdout)["recording"] for p in (first, again)]
+    assert all(r["mode"] == "sim" and r["scenario"] == "paper-free" for r in recs), recs
+    paths = [Path(r["path"]) for r in recs]
     assert first.returncode == again.returncode == 0, first.stderr + again.stderr
     assert paths[0] != paths[1] and all(p.parent.parent == out and p.is_file() for p in paths), f"--out {out}: {paths}"
 

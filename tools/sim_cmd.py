@@ -3,7 +3,8 @@
 The recording (default ``runs/<scenario>-sim-<date>-<time>-<random>/run.mcap``) has the odom, beta, cmd,
 graph and status channels a distributed run has, so ``zflock analyze`` reads both alike.
 ``--json`` prints one JSON object on stdout: the Goals keys at top level, plus ``precondition``,
-``recording``, ``scenario``, ``seed``, ``wall_s`` and ``steps_per_s``.
+``recording`` (null with ``--no-record``; else path, run, mode, scenario and seed, named as in
+``zflock analyze --json``), ``scenario``, ``seed``, ``wall_s`` and ``steps_per_s``.
 """
 
 from __future__ import annotations
@@ -53,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
         doc = msgspec.to_builtins(goals)
         doc.update(
             precondition=msgspec.to_builtins(result.precondition),
-            recording=None if path is None else str(path),
+            # The keys of ``zflock analyze --json``'s recording object that a sim knows at its end.
+            recording=None if path is None else {"path": str(path), "run": run_id, "mode": "sim", "scenario": scn.name, "seed": scn.seed},
             scenario=scn.name,
             seed=scn.seed,
             wall_s=result.wall_s,
