@@ -292,3 +292,11 @@ def test_bad_input_exits_2(tmp_path, free20, capsys):
         assert rc == 2 and message in err, f"args {args}: rc {rc}, stderr {err!r}"
     out = cli(str(junk))  # and through the installed entry point, as a process
     assert out.returncode == 2 and "not an MCAP file" in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+def test_seq_gaps_counts_skipped_commands_per_robot_not_restarts():
+    ids = np.array([0, 1, 0, 1, 0, 0, 1, 0])
+    seqs = np.array([0, 0, 1, 1, 4, 5, 3, 0])  # robot 0 skips 2, 3 then restarts at 0; robot 1 skips 2
+    got = analyze.seq_gaps(ids, seqs)
+    assert got == 3, f"seq_gaps({ids.tolist()}, {seqs.tolist()}) = {got}, expected 2 + 1"
+    assert analyze.seq_gaps(np.zeros(0, np.int64), np.zeros(0, np.int64)) == 0

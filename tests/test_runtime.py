@@ -21,6 +21,7 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
+from zflock.tools.analyze import analyze
 from zflock.tools.launcher import ROBOT_NICE
 from zflock.world.sim import simulate
 
@@ -212,6 +213,7 @@ def test_realtime_smoke(tmp_path):
     with_nb = sum(1 for c in cmds if c.neighbours)
     assert with_nb >= 0.9 * len(cmds), f"only {with_nb} of {len(cmds)} realtime commands used any neighbour"
     assert g["recording"]["status"]["state"] == "done", g["recording"]["status"]
+    assert g["recording"]["commands_missing"] == 0, f"a 15-robot realtime run lost commands: {g['recording']}"
     assert g["d_min"] > 1.0, f"d_min {g['d_min']}"
 
 
@@ -326,6 +328,11 @@ def test_killed_robot_is_noticed_the_rest_go_on_it_rejoins_and_ctrl_c_cleans_up(
         assert after, f"no command of the restarted robot 2 after tick {back.tick} (run reached {last_tick})"
         gap = [t for t in cmds2 if death.tick < t <= before_restart]
         assert not gap, f"robot 2 commanded at ticks {gap[:5]} while dead"
+        # The death shows in the analysis as missing commands (status ticks bound it within a few ticks).
+        missing = analyze(mcap).recording_info()["commands_missing"]
+        hole = max(b - a - 1 for a, b in zip(cmds2, cmds2[1:]))
+        dead_for = back.tick - death.tick
+        assert missing >= hole >= 0.9 * dead_for, f"commands_missing {missing}, robot 2's longest gap {hole}, dead from status tick {death.tick} to {back.tick}"
     finally:
         for p in (launcher, restarted):
             if p is not None and p.poll() is None:

@@ -155,7 +155,7 @@ class _Decoded:
         nb = ("neighbour_ticks",) if comm else ()
         spec = {
             "odom": (m.Odometry, _Columns({"tick": i, "t_ns": i, "id": i, "x": f, "y": f, "theta": f, "v": f, "w": f, "u_clipped": b, "tau_clipped": b})),
-            "cmd": (m.Command, _Columns({"tick": i, "id": i, "u": f, "tau": f}, nb)),
+            "cmd": (m.Command, _Columns({"tick": i, "id": i, "u": f, "tau": f, "seq": i}, nb)),
             "beta": (m.ProjectionAgents, _Columns({"tick": i, "id": i}, derived={"theta_ddot": _max_abs_theta_ddot})),
             "graph": (m.Graph, _Columns({"tick": i}, ("src", "dst"))),
             "state": (m.RobotState, _Columns({"tick": i, "id": i})),
@@ -233,6 +233,7 @@ class Replay:
     rx_sender_tick: np.ndarray
     rx_age_ns: np.ndarray
     staleness: np.ndarray  # (U,) cmd tick - neighbour tick, per neighbour state used
+    commands_missing: int  # gaps in each robot's command seq (see seq_gaps)
 
     def edges(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Directed edges (robot ids) in force at tick index k."""
@@ -328,8 +329,22 @@ def load(rec: Recording, *, progress: bool = False) -> Replay:
         counts=dict(counts), bad=dict(dec.bad), first_error=dec.first_error, statuses=dec.status, health=dec.health,
         state_tick=st["tick"], state_id=st["id"], rx_tick=rx["tick"], rx_id=rx["id"],
         rx_recv=np.repeat(rx["id"], rx["senders_len"]), rx_sender=rx["senders"], rx_sender_tick=rx["sender_ticks"],
-        rx_age_ns=rx["age_ns"], staleness=staleness,
+        rx_age_ns=rx["age_ns"], staleness=staleness, commands_missing=seq_gaps(cm["id"], cm["seq"]),
     )
+
+
+def seq_gaps(ids: np.ndarray, seqs: np.ndarray) -> int:
+    """Commands a robot sent that the recording lacks: the seq numbers skipped between consecutive
+    commands of one robot, in file order. ids, seqs: (M,) -> int.
+
+    Realtime traffic DROPs under congestion (the recorder's link included), so this is how a loss
+    shows; in lockstep (seq = tick) it counts the ticks a robot was dead. A restarted robot's
+    seq starting again lower is not a gap.
+    """
+    order = np.argsort(ids, kind="stable")
+    s, same = seqs[order], ids[order][1:] == ids[order][:-1]
+    step = np.diff(s)
+    return int(np.sum((step - 1)[same & (step > 1)]))
 
 
 # --------------------------------------------------------------------------- goals
@@ -551,6 +566,7 @@ class Analysis:
             "messages": rp.counts,
             "recorder": rec.summary,
             "first_tick": int(rp.ticks[0]),
+            "commands_missing": rp.commands_missing,
             "status": None if last is None else {"state": last.state, "tick": last.tick, "reason": last.reason},
         }
 
@@ -591,6 +607,9 @@ def report(a: Analysis) -> str:
         lines.append("note: recorder drops: " + ", ".join(f"{k} {v}" for k, v in sorted(info["recorder"]["drops"].items())))
     if info["first_tick"] != 0:
         lines.append(f"note: odometry starts at tick {info['first_tick']}; the precondition is checked there")
+    if info["commands_missing"]:
+        what = "dropped in transit or robots dead" if info["mode"] == "realtime" else "ticks at which robots were dead"
+        lines.append(f"note: {info['commands_missing']} commands missing from the recording (gaps in command seq: {what})")
     if info["status"] and info["status"]["state"] != "done":
         lines.append(f"note: last world status {info['status']['state']} {info['status']['reason']}".rstrip())
     for w in a.precondition.warnings:

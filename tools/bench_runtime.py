@@ -25,6 +25,7 @@ from pathlib import Path
 
 import msgspec
 import numpy as np
+from zflock.tools.analyze import seq_gaps
 from zflock.tools.launcher import Launch, client_config, start_router
 
 from zflock import keys, protocol
@@ -153,6 +154,8 @@ def _from_recording(mcap: Path) -> dict:
     rx_per_tick: dict[int, list[int]] = {}
     nb_per_tick: dict[int, list[int]] = {}
     health: dict[str, dict[str, int]] = {}
+    cmd_ids: list[int] = []
+    cmd_seqs: list[int] = []
     for topic, payload, _lt, _pt in rec.messages([keys.channel(keys.rx(rec.info.run, 0)), keys.channel(keys.cmd(rec.info.run, 0)),
                                                    keys.channel(keys.health(rec.info.run, "x"))]):
         m = dec.decode(payload)
@@ -160,12 +163,16 @@ def _from_recording(mcap: Path) -> dict:
             rx_per_tick.setdefault(m.id, []).append(len(m.senders))
         elif isinstance(m, protocol.Command):
             nb_per_tick.setdefault(m.id, []).append(len(m.neighbours))
+            cmd_ids.append(m.id)
+            cmd_seqs.append(m.seq)
         elif isinstance(m, protocol.Health):
             health[m.node] = m.counters
     return {
         "rx": [float(np.mean(v)) for _i, v in sorted(rx_per_tick.items())],
         "nb": [float(np.mean(v)) for _i, v in sorted(nb_per_tick.items())],
         "health": health,
+        "commands": len(cmd_ids),
+        "commands_missing": seq_gaps(np.array(cmd_ids, np.int64), np.array(cmd_seqs, np.int64)),
     }
 
 
@@ -282,6 +289,7 @@ def _realtime(base: Path, robots: int, duration: float) -> list[tuple[str, str, 
         *((f"  CPU per control step, {kind}", f"{cpu_s / max(steps, 1) * 1e6 * (rt_scn.robots if kind.startswith('robot') else 1):.0f} us", "")
           for kind, cpu_s in _cpu_by_kind(rt["cpu"], rt_scn.robots).items()),
         ("  states received per robot per step", f"mean {rx.mean():.1f} (max {rx.max():.1f})", f"neighbours used {nb.mean():.1f}"),
+        ("  commands missing from the recording", f"{rt['commands_missing']} of {rt['commands'] + rt['commands_missing']}", "realtime DROPs under congestion"),
     ]
     if rt["mem"]:
         rss = np.array([m[0] for m in rt["mem"]]) / 1024
