@@ -89,7 +89,7 @@ def _die_with_parent() -> None:
 # router (the radio), the world (the clock) and the recorder must still run, or a starved router
 # leaves Zenoh links congested for the 5 s after which Zenoh closes them and the run falls apart.
 # Raising one's own niceness needs no privilege; on real robots each has its own CPU.
-ROBOT_NICE = 10
+ROBOT_NICE = 19
 
 
 def _robot_preexec() -> None:
