@@ -89,7 +89,7 @@ def _die_with_parent() -> None:
 # router (the radio), the world (the clock) and the recorder must still run, or a starved router
 # leaves Zenoh links congested for the 5 s after which Zenoh closes them and the run falls apart.
 # Raising one's own niceness needs no privilege; on real robots each has its own CPU.
-ROBOT_NICE = 19
+ROBOT_NICE = 10
 
 
 def _robot_preexec() -> None:
@@ -163,6 +163,28 @@ class Launch:
             return "\n".join(child.log.read_text(errors="replace").splitlines()[-lines:])
         except OSError:
             return ""
+
+
+def wait_for_recorder(launch: Launch, recorder: Child, mcap: Path) -> bool:
+    """Wait for the recorder to finish: FINISH_S, and longer while the file still grows.
+
+    Behind on an oversubscribed machine it may write its backlog well after the run has ended;
+    stopping it then would lose what it holds. Gives up FINISH_S after the last growth.
+    """
+    def size() -> int:
+        try:
+            return mcap.stat().st_size
+        except OSError:
+            return -1
+
+    last_size, last_growth = size(), time.monotonic()
+    while not launch.wait([recorder], 1.0):
+        now_size = size()
+        if now_size != last_size:
+            last_size, last_growth = now_size, time.monotonic()
+        elif time.monotonic() - last_growth > FINISH_S:
+            return False
+    return True
 
 
 def start_router(launch: Launch) -> tuple[Child, str]:
@@ -268,8 +290,8 @@ def run(args: argparse.Namespace) -> int:
             status = progress_loop(session, scn, run_id, launch, world, stop, sys.stderr.isatty())
         if world.proc.returncode != 0:
             failure = f"the world exited with {world.proc.returncode}; see {world.log}:\n{launch.tail(world)}"
-        if not launch.wait([recorder], FINISH_S):
-            failure = failure or f"the recorder did not finish within {FINISH_S:g} s; see {recorder.log}"
+        if not wait_for_recorder(launch, recorder, mcap):
+            failure = failure or f"the recorder did not finish within {FINISH_S:g} s of its last write; see {recorder.log}"
         launch.wait(robots, TERM_S)
     except Stopped:
         interrupted = True
