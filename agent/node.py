@@ -34,25 +34,13 @@ import time
 
 import zenoh
 from zflock.agent.brain import Brain
-from zflock.world.layouts import initial_state
+from zflock.layouts import initial_state
 
 from zflock import keys, protocol
 from zflock.config import Scenario, load_scenario
 from zflock.errors import ProtocolError, ScenarioError
-from zflock.zenoh_cli import (
-    DEFAULT_ROUTER,
-    Drops,
-    Stopped,
-    StopSignals,
-    Waker,
-    add_zenoh_arguments,
-    open_session,
-    probability,
-    run_id,
-    setup_logging,
-    tick_congestion,
-    zenoh_config,
-)
+from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session, zenoh_config
+from zflock.nodes.runner import Drops, Stopped, StopSignals, Waker, probability, run_id, setup_logging, tick_congestion
 
 STATE_WAIT_S = 1.0  # lockstep: longest wait for an expected neighbour state (a dead one never comes)
 HEALTH_EVERY_S = 1.0

@@ -11,7 +11,7 @@ from zflock import protocol
 from zflock.agent import control
 from zflock.agent.brain import Brain, agents_to_messages
 from zflock.config import Scenario
-from zflock.world.layouts import initial_state
+from zflock.layouts import initial_state
 from zflock.world.physics import apply_limits, rk4_step
 
 

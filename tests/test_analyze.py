@@ -22,10 +22,11 @@ from PIL import Image
 from zflock import keys, protocol, recording
 from zflock.agent.brain import Brain
 from zflock.config import Limits, Timing, load_scenario
-from zflock.metrics import GoalTracker, check_precondition
+from zflock.world.goals import GoalTracker, check_precondition
 from zflock.tools import analyze
-from zflock.world.layouts import initial_state
-from zflock.world.physics import State, apply_limits, rk4_step
+from zflock.layouts import initial_state
+from zflock.layouts import State
+from zflock.world.physics import apply_limits, rk4_step
 from zflock.world.sim import simulate
 
 

@@ -10,7 +10,7 @@ import pytest
 from zflock import config
 from zflock.config import ExplicitLayout, load_scenario, parse_scenario, to_toml, with_overrides
 from zflock.errors import ScenarioError
-from zflock.world.layouts import circles_positions, initial_state
+from zflock.layouts import circles_positions, initial_state
 
 
 @pytest.mark.parametrize(

@@ -12,7 +12,8 @@ from hypothesis.extra import numpy as hnp
 
 from zflock.agent import control
 from zflock.config import LawParams
-from zflock.world.physics import State, rk4_step
+from zflock.layouts import State
+from zflock.world.physics import rk4_step
 
 P = LawParams()
 finite = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)

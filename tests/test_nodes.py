@@ -15,13 +15,13 @@ import pytest
 import zenoh
 from zflock.agent.brain import Brain
 from zflock.agent.node import Robot
-from zflock.world.layouts import initial_state
+from zflock.layouts import initial_state
 from zflock.world.node import World
 
 from zflock import keys, protocol
 from zflock.config import load_scenario
 from zflock.recording import INVALID_TOPIC_LEAF, open_recording
-from zflock.zenoh_cli import Drops
+from zflock.nodes.runner import Drops
 
 RUN = "nodetest"
 LOG = logging.getLogger("test_nodes")

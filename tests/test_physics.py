@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from zflock.world.physics import State, apply_limits, rk4_step
+from zflock.layouts import State
+from zflock.world.physics import apply_limits, rk4_step
 
 
 def _run(state: State, u: np.ndarray, tau: np.ndarray, dt: float, steps: int) -> State:

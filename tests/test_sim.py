@@ -17,11 +17,11 @@ from mcap.reader import make_reader
 from zflock import protocol
 from zflock.config import load_scenario, parse_scenario
 from zflock.errors import ScenarioError
-from zflock.metrics import GoalTracker, check_precondition
+from zflock.world.goals import GoalTracker, check_precondition
 from zflock.recording import Recorder, RunInfo
 from zflock.world import sim
-from zflock.world.layouts import initial_state
-from zflock.world.physics import State
+from zflock.layouts import initial_state
+from zflock.layouts import State
 
 # A small flock that exercises everything the model has: two obstacles sensed for hundreds of
 # ticks, a leader, a rotating reference, and fast robots with a tight u limit, so that edges

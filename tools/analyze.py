@@ -2,7 +2,7 @@
 
 The goals are recomputed the way the run computed them, so ``zflock sim --json`` and this give
 the same numbers for the same run: the scenario is rebuilt from the recorded TOML, the theorem's
-precondition is checked on the tick-0 odometry, and ``metrics.GoalTracker`` is fed once per
+precondition is checked on the tick-0 odometry, and ``world.goals.GoalTracker`` is fed once per
 odometry tick k with the true states of tick k, per robot the latest computed command with tick
 <= k (in lockstep exactly tick k's; realtime commands are asynchronous), the latest graph with
 tick <= k, the projection agents of tick k and the clip flags of the tick-k odometry. A robot
@@ -33,7 +33,7 @@ from tqdm import tqdm
 from zflock import keys, protocol
 from zflock.config import Scenario
 from zflock.errors import RecordingError
-from zflock.metrics import (
+from zflock.world.goals import (
     Goals,
     GoalTracker,
     Precondition,
@@ -41,7 +41,7 @@ from zflock.metrics import (
     goals_table,
 )
 from zflock.recording import Recording, invalid_topic, open_recording
-from zflock.world.physics import State
+from zflock.layouts import State
 
 
 ALL_PAIRS_MAX_ROBOTS = 200  # up to this many robots the per-tick minimum distance is one vectorised pass

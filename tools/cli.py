@@ -19,8 +19,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "scenarios": ("zflock.tools.scenarios_cmd", "list the built-in scenarios (or print one as TOML)"),
     "world": ("zflock.world.node", "the world process: true state, clock, physics, obstacle agents"),
     "agent": ("zflock.agent.node", "one robot process"),
-    "record": ("zflock.tools.recorder", "record a run's whole key space to MCAP"),
-    "router": ("zflock.tools.router", "a Zenoh router (a Python session in router mode)"),
+    "record": ("zflock.nodes.recorder", "record a run's whole key space to MCAP"),
+    "router": ("zflock.nodes.router", "a Zenoh router (a Python session in router mode)"),
 }
 
 

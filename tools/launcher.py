@@ -34,14 +34,8 @@ from tqdm import tqdm
 from zflock import keys, protocol
 from zflock.config import Scenario, load_scenario, to_toml
 from zflock.errors import LaunchError, ProtocolError, ScenarioError
-from zflock.zenoh_cli import (
-    Stopped,
-    StopSignals,
-    add_zenoh_arguments,
-    open_session,
-    probability,
-    zenoh_config,
-)
+from zflock.zenoh_cli import add_zenoh_arguments, open_session, zenoh_config
+from zflock.nodes.runner import Stopped, StopSignals, probability
 
 ROUTER_UP_S = 15.0  # the router must accept connections within this
 STOP_WORLD_S = 10.0  # the world announces the end and waits for the robots (bounded by its own linger)

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import msgspec
 
-from zflock import config, keys, metrics
+from zflock import config, keys
+from zflock.world import goals as metrics
 from zflock.errors import ScenarioError
 from zflock.recording import Recorder, RunInfo
 from zflock.world.sim import simulate

@@ -33,26 +33,16 @@ import numpy as np
 import zenoh
 from zflock.agent import control
 from zflock.agent.brain import agents_to_messages
-from zflock.world.layouts import initial_state
+from zflock.layouts import initial_state
 from zflock.world.neighbours import pairs_within
-from zflock.world.physics import State, apply_limits, rk4_step
+from zflock.layouts import State
+from zflock.world.physics import apply_limits, rk4_step
 
 from zflock import keys, protocol
 from zflock.config import Scenario, load_scenario
 from zflock.errors import ProtocolError
-from zflock.zenoh_cli import (
-    DEFAULT_ROUTER,
-    Drops,
-    Stopped,
-    StopSignals,
-    Waker,
-    add_zenoh_arguments,
-    open_session,
-    run_id,
-    setup_logging,
-    tick_congestion,
-    zenoh_config,
-)
+from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session, zenoh_config
+from zflock.nodes.runner import Drops, Stopped, StopSignals, Waker, run_id, setup_logging, tick_congestion
 
 WAKE = "wake"  # robot id chunk of the world's local wake-up key (never a number, so never a robot)
 STATUS_EVERY_S = 0.1  # progress status while running [wall s]

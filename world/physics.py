@@ -10,23 +10,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-
-class State(NamedTuple):
-    """True state of N robots; every field (N,). Headings are continuous (never wrapped)."""
-
-    x: np.ndarray
-    y: np.ndarray
-    theta: np.ndarray
-    v: np.ndarray
-    w: np.ndarray
-
-    @property
-    def q(self) -> np.ndarray:
-        """Positions (N, 2)."""
-        return np.stack([self.x, self.y], axis=1)
-
-    def copy(self) -> "State":
-        return State(*(a.copy() for a in self))
+from zflock.layouts import State
 
 
 def _derivative(s: np.ndarray, u: np.ndarray, tau: np.ndarray) -> np.ndarray:

@@ -30,11 +30,12 @@ from zflock.agent import control
 from zflock.agent.brain import agents_to_messages
 from zflock.config import LawParams, Scenario
 from zflock.errors import ScenarioError
-from zflock.metrics import GoalTracker, Goals, Precondition, check_precondition
+from zflock.world.goals import GoalTracker, Goals, Precondition, check_precondition
 from zflock.recording import Recorder
-from zflock.world.layouts import initial_state
+from zflock.layouts import initial_state
 from zflock.world.neighbours import pairs_between
-from zflock.world.physics import State, apply_limits, rk4_step
+from zflock.layouts import State
+from zflock.world.physics import apply_limits, rk4_step
 
 # Verlet skin [m]: a list built with cutoff R + SKIN stays exact until robots have moved SKIN/2
 # (about 50 ticks at 1 m/s and dt = 0.01); larger skins mean more candidate pairs per tick.

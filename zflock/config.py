@@ -241,29 +241,38 @@ def with_overrides(
     duration: float | None = None,
     mode: str | None = None,
 ) -> Scenario:
-    """Apply the command line's ``--seed``/``--robots``/``--duration``/``--mode``; re-validated like a file."""
-    replace = msgspec.structs.replace
+    """Apply the command line's ``--seed``/``--robots``/``--duration``/``--mode``; validated like a file.
+
+    The changed tree goes back through ``msgspec.convert``, which checks every constraint and
+    ``__post_init__`` rule a TOML file meets (no text round trip).
+    """
+    if seed is robots is duration is mode is None:
+        return _at_least_one_tick(scn)
+    tree = msgspec.to_builtins(scn)
     if seed is not None:
         if not 0 <= seed < 2**63:
             raise ScenarioError(f"--seed {seed}: must be in [0, 2**63)")
-        scn = replace(scn, seed=seed)
+        tree["seed"] = seed
     if robots is not None:
         if isinstance(scn.init, ExplicitLayout):
             raise ScenarioError("--robots cannot change an explicit layout")
         if not 1 <= robots <= 1_000_000:
             raise ScenarioError(f"--robots {robots}: must be in [1, 1000000]")
-        try:
-            scn = replace(scn, init=replace(scn.init, robots=robots))
-        except ValueError as exc:  # __post_init__ checks, e.g. a leader id beyond the new count
-            raise ScenarioError(f"--robots {robots}: {exc}") from exc
+        tree["init"]["robots"] = robots
     if duration is not None:
         if not 0 < duration <= 1e6:
             raise ScenarioError(f"--duration {duration}: must be in (0, 1e6] seconds")
-        scn = replace(scn, timing=replace(scn.timing, duration=duration))
+        tree["timing"]["duration"] = duration
     if mode is not None:
-        scn = replace(scn, runtime=replace(scn.runtime, mode=mode))
-    # Round-trip through the validator so overrides obey the same rules as files.
-    scn = parse_scenario(to_toml(scn), "command line")
+        tree["runtime"]["mode"] = mode
+    try:
+        scn = msgspec.convert(tree, Scenario)
+    except msgspec.ValidationError as exc:  # e.g. a leader id beyond the new robot count
+        raise ScenarioError(f"command line: {exc}") from exc
+    return _at_least_one_tick(scn)
+
+
+def _at_least_one_tick(scn: Scenario) -> Scenario:
     if scn.ticks < 1:
         raise ScenarioError(f"duration {scn.timing.duration} s is shorter than one tick (dt = {scn.timing.dt} s)")
     return scn

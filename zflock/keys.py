@@ -12,6 +12,7 @@ key                                             message                  who put
 ``zflock/<run>/robot/<id>/rx``                  RxLog                    robot
 ``zflock/<run>/world/graph``                    Graph                    world
 ``zflock/<run>/world/status``                   WorldStatus              world
+``zflock/<run>/world/scenario``                 RunSpec (queryable)      world answers ``get``
 ``zflock/<run>/health/<node>``                  Health                   every node
 ``zflock/<run>/alive/robot/<id>``               liveliness token         robot
 ``zflock/<run>/alive/<node>``                   liveliness token         world, recorder
@@ -28,6 +29,7 @@ import math
 import re
 import secrets
 import time
+from typing import NamedTuple
 
 ROOT = "zflock"
 _RUN_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
@@ -93,6 +95,11 @@ def status(run: str) -> str:
     return f"{run_prefix(run)}/world/status"
 
 
+def scenario(run: str) -> str:
+    """The world's queryable: a ``get`` (``?id=I`` for robot I's current state too) returns the run's RunSpec."""
+    return f"{run_prefix(run)}/world/scenario"
+
+
 def health(run: str, node: str) -> str:
     return f"{run_prefix(run)}/health/{node}"
 
@@ -103,6 +110,43 @@ def alive_robot(run: str, robot: int | str) -> str:
 
 def alive_node(run: str, node: str) -> str:
     return f"{run_prefix(run)}/alive/{node}"
+
+
+class KeyInfo(NamedTuple):
+    """What a concrete data key says: its run, the kind of message it carries, the robot it names."""
+
+    run: str
+    kind: str  # state, odom, beta, cmd, rx, graph, status, scenario, health
+    robot: int | None  # the robot id the key names (None: world keys, health)
+    node: str | None = None  # health/<node>
+
+
+_WORLD_LEAVES = frozenset({"graph", "status", "scenario"})
+_ROBOT_LEAVES = frozenset({"odom", "beta", "cmd", "rx"})
+
+
+def parse(key: str) -> KeyInfo:
+    """Split a data key of the key space; ValueError for anything else (a stranger's key)."""
+    parts = key.split("/")
+    n = len(parts)
+    if n < 4 or parts[0] != ROOT:
+        raise ValueError(f"{key!r} is not a zflock data key")
+    run, area = parts[1], parts[2]
+    if area == "state" and n == 6:
+        return KeyInfo(run, "state", _robot_chunk(parts[5], key))
+    if area == "robot" and n == 5 and parts[4] in _ROBOT_LEAVES:
+        return KeyInfo(run, parts[4], _robot_chunk(parts[3], key))
+    if area == "world" and n == 4 and parts[3] in _WORLD_LEAVES:
+        return KeyInfo(run, parts[3], None)
+    if area == "health" and n == 4:
+        return KeyInfo(run, "health", None, parts[3])
+    raise ValueError(f"{key!r} is not a zflock data key")
+
+
+def _robot_chunk(chunk: str, key: str) -> int:
+    if not chunk.isdigit() or len(chunk) > 8:  # isdigit: no sign, no spaces; 8 digits > any RobotId
+        raise ValueError(f"{key!r}: {chunk!r} is not a robot id")
+    return int(chunk)
 
 
 def robot_id_from_key(key: str) -> int:

@@ -6,9 +6,13 @@ nanoseconds everywhere (``*_ns``); simulated time is ``t_ns``, wall-clock (``tim
 stamps are ``wall_ns``/``sent_ns``. Ids are 0-based robot indices.
 
 Evolve a message only by appending fields with defaults (msgspec's schema-evolution rules), so
-that old recordings still decode. Build one ``Decoder`` per node at start-up with ``decoder()``
-and check what it returns with ``validate``: a malformed or hostile message raises
-``ProtocolError`` for the node to count and log, never to crash on.
+that old recordings still decode.
+
+The one way in: every node builds one ``Intake`` at start-up and passes every sample through
+``Intake.take(key, payload)``. The key says which message type may arrive on it (``keys.parse``)
+and that type's own decoder is used; then the run, finiteness, ids and the key's robot id are
+checked. Anything else raises ``ProtocolError`` with a ``reason`` for the node to count and log,
+never to crash on.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from typing import Annotated, Literal, Union
 import msgspec
 from msgspec import Meta, Struct
 
+from zflock import keys
 from zflock.errors import ProtocolError
 
 Tick = Annotated[int, Meta(ge=0, le=2**62)]
@@ -141,8 +146,36 @@ class Health(Message, tag="health"):
     counters: dict[str, int] = {}
 
 
-AnyMessage = Union[Odometry, RobotState, ProjectionAgents, Command, RxLog, Graph, WorldStatus, Health]
-MESSAGE_TYPES: tuple[type[Message], ...] = (Odometry, RobotState, ProjectionAgents, Command, RxLog, Graph, WorldStatus, Health)
+class Start(Struct, kw_only=True):
+    """One robot's kinematic state (x, y, theta, v, w), e.g. where it is when it (re)joins."""
+
+    x: float
+    y: float
+    theta: float
+    v: float
+    w: float
+
+
+class RunSpec(Message, tag="spec"):
+    """World -> whoever asks on ``world/scenario``: the run's full scenario as TOML (``config.to_toml``).
+
+    Asked with ``?id=I`` it also carries ``start``: robot I's true state now (X_0 before the run
+    starts), so a robot subscribes where it is before it says it is alive.
+    """
+
+    scenario: str
+    mode: str = "lockstep"
+    id: RobotId | None = None
+    start: Start | None = None
+
+
+AnyMessage = Union[Odometry, RobotState, ProjectionAgents, Command, RxLog, Graph, WorldStatus, Health, RunSpec]
+MESSAGE_TYPES: tuple[type[Message], ...] = (Odometry, RobotState, ProjectionAgents, Command, RxLog, Graph, WorldStatus, Health, RunSpec)
+# The type each kind of key (``keys.parse(key).kind``) carries.
+KIND_TYPES: dict[str, type[Message]] = {
+    "odom": Odometry, "state": RobotState, "beta": ProjectionAgents, "cmd": Command, "rx": RxLog,
+    "graph": Graph, "status": WorldStatus, "health": Health, "scenario": RunSpec,
+}
 
 _encoder = msgspec.json.Encoder()
 
@@ -151,9 +184,9 @@ def encode(msg: Message) -> bytes:
     return _encoder.encode(msg)
 
 
-def decoder() -> msgspec.json.Decoder:
-    """A typed decoder of any zflock message; build one per node at start-up."""
-    return msgspec.json.Decoder(AnyMessage)
+def decoder(msg_type: type = AnyMessage) -> msgspec.json.Decoder:
+    """A typed decoder of ``msg_type`` (default: any zflock message); build them once, at start-up."""
+    return msgspec.json.Decoder(msg_type)
 
 
 _FLOAT_FIELDS = {
@@ -165,34 +198,103 @@ _FLOAT_FIELDS = {
 def decode(dec: msgspec.json.Decoder, payload: bytes | bytearray | memoryview, *, run: str, robots: int | None = None) -> Message:
     """Decode and validate one payload: right run, finite numbers, ids below ``robots``.
 
-    Raises ProtocolError with the reason; the caller counts and logs it.
+    Raises ProtocolError with the reason; the caller counts and logs it. ``Intake.take`` is the
+    way in for samples off Zenoh (it also checks the key); this is for payloads without a key.
     """
     try:
         msg = dec.decode(payload)
     except msgspec.ValidationError as exc:
-        raise ProtocolError(f"invalid: {exc}") from None
+        raise ProtocolError(f"invalid: {exc}", "invalid") from None
     except msgspec.DecodeError as exc:
-        raise ProtocolError(f"malformed: {exc}") from None
+        raise ProtocolError(f"malformed: {exc}", "malformed") from None
     if msg.run != run:
-        raise ProtocolError(f"wrong run {msg.run!r} (this run is {run!r})")
+        raise ProtocolError(f"wrong run {msg.run!r} (this run is {run!r})", "wrong_run")
     for name in _FLOAT_FIELDS[type(msg)]:
         if not math.isfinite(getattr(msg, name)):  # JSON has no NaN, but 1e999 decodes to inf
-            raise ProtocolError(f"non-finite {type(msg).__name__}.{name}")
+            raise ProtocolError(f"non-finite {type(msg).__name__}.{name}", "non_finite")
     if robots is not None:
         rid = getattr(msg, "id", None)
         if rid is not None and rid >= robots:
-            raise ProtocolError(f"robot id {rid} outside 0..{robots - 1}")
-    if isinstance(msg, Command) and len(msg.neighbours) != len(msg.neighbour_ticks):
-        raise ProtocolError("cmd: neighbours and neighbour_ticks differ in length")
-    if isinstance(msg, Graph) and len(msg.src) != len(msg.dst):
-        raise ProtocolError("graph: src and dst differ in length")
-    if isinstance(msg, RxLog) and not len(msg.senders) == len(msg.sender_ticks) == len(msg.age_ns):
-        raise ProtocolError("rx: senders, sender_ticks and age_ns differ in length")
-    if isinstance(msg, ProjectionAgents):
-        for a in msg.agents:
-            if not all(math.isfinite(getattr(a, f)) for f in _AGENT_FLOATS):
-                raise ProtocolError("beta: non-finite projection agent")
+            raise ProtocolError(f"robot id {rid} outside 0..{robots - 1}", "bad_id")
+    check = _CHECKS.get(type(msg))
+    if check is not None:
+        check(msg)
     return msg
+
+
+def _check_cmd(msg: Command) -> None:
+    if len(msg.neighbours) != len(msg.neighbour_ticks):
+        raise ProtocolError("cmd: neighbours and neighbour_ticks differ in length", "inconsistent")
+
+
+def _check_graph(msg: Graph) -> None:
+    if len(msg.src) != len(msg.dst):
+        raise ProtocolError("graph: src and dst differ in length", "inconsistent")
+
+
+def _check_rx(msg: RxLog) -> None:
+    if not len(msg.senders) == len(msg.sender_ticks) == len(msg.age_ns):
+        raise ProtocolError("rx: senders, sender_ticks and age_ns differ in length", "inconsistent")
+
+
+def _check_beta(msg: ProjectionAgents) -> None:
+    for a in msg.agents:
+        if not all(math.isfinite(getattr(a, f)) for f in _AGENT_FLOATS):
+            raise ProtocolError("beta: non-finite projection agent", "non_finite")
+
+
+def _check_spec(msg: RunSpec) -> None:
+    if msg.start is not None and not all(math.isfinite(getattr(msg.start, f)) for f in Start.__struct_fields__):
+        raise ProtocolError("spec: non-finite start", "non_finite")
+
+
+_CHECKS = {Command: _check_cmd, Graph: _check_graph, RxLog: _check_rx, ProjectionAgents: _check_beta, RunSpec: _check_spec}
+
+
+class Intake:
+    """One node's way in for samples off Zenoh: a decoder per key kind, built once at start-up.
+
+    ``take(key, payload)`` returns the message the key's kind carries, checked like ``decode``
+    plus: the key is of this run, and the robot id the key names is the message's ``id`` (a
+    health message's ``node`` is its key's). Raises ProtocolError; ``reason`` says which rule broke.
+    Not thread-safe (msgspec decoders are not): one Intake per thread that decodes.
+    """
+
+    def __init__(self, run: str, robots: int | None = None) -> None:
+        self.run = keys.check_run(run)
+        self.robots = robots
+        self._decoders = {kind: decoder(t) for kind, t in KIND_TYPES.items()}
+
+    def take(self, key: str, payload: bytes | bytearray | memoryview) -> Message:
+        try:
+            info = keys.parse(key)
+        except ValueError as exc:
+            raise ProtocolError(str(exc), "bad_key") from None
+        if info.run != self.run:
+            raise ProtocolError(f"key {key!r} is not of run {self.run!r}", "wrong_run")
+        dec = self._decoders[info.kind]
+        try:
+            msg = decode(dec, payload, run=self.run, robots=self.robots)
+        except ProtocolError as exc:
+            if exc.reason == "invalid" and _tag(payload) not in (None, KIND_TYPES[info.kind].__struct_config__.tag):
+                raise ProtocolError(f"{key}: a {_tag(payload)!r} message on a {info.kind} key", "wrong_type") from None
+            raise
+        if info.robot is not None and msg.id != info.robot:
+            raise ProtocolError(f"{key} carries robot id {msg.id}", "id_mismatch")
+        if info.node is not None and msg.node != info.node:
+            raise ProtocolError(f"{key} carries node {msg.node!r}", "id_mismatch")
+        return msg
+
+
+_tag_decoder = msgspec.json.Decoder(dict[str, object])
+
+
+def _tag(payload: bytes | bytearray | memoryview) -> object:
+    """The ``type`` of a payload that failed validation (only to name a wrong-type drop)."""
+    try:
+        return _tag_decoder.decode(payload).get("type")
+    except msgspec.DecodeError:
+        return None
 
 
 _AGENT_FLOATS = tuple(f for f in ProjectionAgent.__struct_fields__ if f != "obstacle")

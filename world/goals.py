@@ -28,7 +28,7 @@ from zflock.agent import control
 from zflock.config import Scenario
 from zflock.world.neighbours import connected as graph_connected
 from zflock.world.neighbours import min_distance, pairs_within
-from zflock.world.physics import State
+from zflock.layouts import State
 
 HEADING_TOL_RAD = 0.01
 SPEED_TOL = 0.01

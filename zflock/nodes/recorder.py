@@ -20,17 +20,8 @@ from zflock import keys, protocol
 from zflock.config import load_scenario
 from zflock.errors import ProtocolError
 from zflock.recording import Recorder, RunInfo
-from zflock.zenoh_cli import (
-    DEFAULT_ROUTER,
-    Drops,
-    Stopped,
-    StopSignals,
-    add_zenoh_arguments,
-    open_session,
-    run_id,
-    setup_logging,
-    zenoh_config,
-)
+from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session, zenoh_config
+from zflock.nodes.runner import Drops, Stopped, StopSignals, run_id, setup_logging
 
 QUIET_S = 0.5  # after done: stop once nothing arrived for this long ...
 DRAIN_MAX_S = 10.0  # ... or this long after done at most

@@ -1,14 +1,33 @@
-"""Initial states of a scenario: the paper's circles, a seeded random connected layout, or explicit."""
+"""The flock's state arrays, and how a scenario starts them: the paper's circles, a seeded random
+connected layout, or explicit. Core, not world: a robot given a scenario file finds its own start here."""
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
 from zflock.config import CirclesLayout, ExplicitLayout, RandomLayout, Scenario
 from zflock.errors import ScenarioError
-from zflock.world.physics import State
+
+
+class State(NamedTuple):
+    """True state of N robots; every field (N,). Headings are continuous (never wrapped)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    theta: np.ndarray
+    v: np.ndarray
+    w: np.ndarray
+
+    @property
+    def q(self) -> np.ndarray:
+        """Positions (N, 2)."""
+        return np.stack([self.x, self.y], axis=1)
+
+    def copy(self) -> "State":
+        return State(*(a.copy() for a in self))
 
 
 def initial_state(scn: Scenario) -> State:

@@ -11,14 +11,8 @@ import threading
 
 import zenoh
 
-from zflock.zenoh_cli import (
-    DEFAULT_ROUTER,
-    StopSignals,
-    add_zenoh_arguments,
-    open_session,
-    setup_logging,
-    zenoh_config,
-)
+from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session, zenoh_config
+from zflock.nodes.runner import StopSignals, setup_logging
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
