@@ -4,24 +4,20 @@ Holds the only state a robot keeps from tick to tick: which neighbours are edges
 hysteresis graph is robot-local) and whether its graph has started (rule 1 applies on the
 first tick it has any neighbour in range). No I/O and no clock: the node feeds it decoded
 messages and publishes what it returns, and the vectorised simulator reproduces it exactly.
-
-Information model (the simulator models the same): a command for odometry tick k uses the
-robot's own state of tick k, the projection agents the world computed at tick k, and the
-neighbours' states it has received. In lockstep those are exactly the neighbours' tick k-1
-states (none at k = 0: at t = 0 nobody has heard from anybody yet).
+Which states a decision uses is ARCHITECTURE.md's information model (step 3).
 """
 
 from __future__ import annotations
 
 import operator
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
 from zflock import protocol
 from zflock.agent import control
 from zflock.config import Scenario
-
 
 _by_id = operator.attrgetter("id")
 
@@ -43,24 +39,6 @@ def agents_to_arrays(agents: Sequence[protocol.ProjectionAgent]) -> control.Proj
         [[g.x, g.y, g.vx, g.vy, g.v, g.theta, g.theta_dot, g.theta_ddot, g.distance] for g in agents], dtype=float
     )
     return control.ProjectionAgents(a[:, 0:2], a[:, 2:4], a[:, 4], a[:, 5], a[:, 6], a[:, 7], a[:, 8])
-
-
-def agents_to_messages(beta: control.ProjectionAgents, obstacle_ids: np.ndarray) -> list[protocol.ProjectionAgent]:
-    return [
-        protocol.ProjectionAgent(
-            obstacle=int(obstacle_ids[b]),
-            x=float(beta.q[b, 0]),
-            y=float(beta.q[b, 1]),
-            vx=float(beta.velocity[b, 0]),
-            vy=float(beta.velocity[b, 1]),
-            v=float(beta.v[b]),
-            theta=float(beta.theta[b]),
-            theta_dot=float(beta.theta_dot[b]),
-            theta_ddot=float(beta.theta_ddot[b]),
-            distance=float(beta.distance[b]),
-        )
-        for b in range(beta.v.shape[0])
-    ]
 
 
 class Brain:

@@ -1,9 +1,14 @@
-"""``zflock agent --id I SCENARIO --run RUN``: one robot — its ``Brain`` between its Zenoh inputs and outputs.
+"""``zflock agent --id I --run RUN [-e ENDPOINT] [SCENARIO]``: one robot — its ``Brain`` between its Zenoh inputs and outputs.
+
+The loop of both timing modes reads: receive (``Intake``: decode and check) -> inbox
+(``agent.inbox``) -> brain (``Brain.decide``, the pure laws) -> publish.
 
 Inputs: its ``odom`` (true state from the world), its ``beta`` (sensed obstacle agents, sent just
 before the odometry), the ``state`` keys of the grid cells around it, the world's ``status``.
 Outputs: its ``state`` (on its cell's key), ``cmd``, ``rx`` (the states it took in per tick) and
-``health``; liveliness token ``alive/robot/<id>``.
+``health``; liveliness token ``alive/robot/<id>``. Without a SCENARIO file the robot asks the
+world for the run's scenario and its own start (``zflock.nodes.spec``), so it needs nothing on
+its machine but the endpoint.
 
 Range limiting: the robot subscribes to ``state/<cx>/<cy>/*`` for the cells of
 ``keys.cells_in_range(x, y, R + subscribe_margin, cell_size)`` only, and re-subscribes (new cells
@@ -11,14 +16,12 @@ declared first, the old ones drained, then undeclared) once it has moved more th
 margin from where it subscribed, so the router drops far robots' states; ``Brain`` then applies
 the exact distance and hysteresis rule.
 
-Lockstep: on odometry tick k the robot publishes its state k, then decides from exactly the
-tick k-1 states (none at k = 0). Zenoh keeps each link's order and the world sends odometry k
-only after every command of tick k-1, which its sender published after its state, so those
-states are normally in already; as a safety net the robot waits (bounded) for a tick k-1 state
-from every robot that was within R + margin/4 of it a tick before (one that cannot have left its
-cells in one tick). Realtime: a control loop at control_hz (x time_scale per wall second) on its
-own clock with the latest odometry and the latest neighbour states younger than stale_after;
-a step finishing after the next release is a deadline miss.
+Timing (ARCHITECTURE.md, "Information model"): in lockstep, on odometry tick k the robot
+publishes its state k, then decides from exactly the tick k-1 states, waiting (bounded) for a
+state from every robot that was within R + margin/4 of it a tick before, in case Zenoh has not
+delivered it yet. In realtime it runs its own control loop at control_hz (x time_scale per wall
+second) with the latest odometry and neighbour states younger than stale_after; a step finishing
+after the next release is a deadline miss.
 
 Fault injection (``--drop-states P``): each received state message is dropped with probability P
 (seeded) before the brain sees it, as a lossy radio would; counted as ``injected_drop``.
@@ -27,20 +30,20 @@ Fault injection (``--drop-states P``): each received state message is dropped wi
 from __future__ import annotations
 
 import argparse
-import logging
 import math
-import random
 import time
 
 import zenoh
-from zflock.agent.brain import Brain
-from zflock.layouts import initial_state
 
 from zflock import keys, protocol
+from zflock.agent.brain import Brain
+from zflock.agent.inbox import LockstepInbox, Radio, RealtimeInbox, RxLog
 from zflock.config import Scenario, load_scenario
 from zflock.errors import ProtocolError, ScenarioError
-from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session, zenoh_config
-from zflock.nodes.runner import Drops, Stopped, StopSignals, Waker, probability, run_id, setup_logging, tick_congestion
+from zflock.layouts import initial_state
+from zflock.nodes import runner, spec
+from zflock.nodes.runner import Node, Waker, probability, run_id, tick_congestion
+from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session
 
 STATE_WAIT_S = 1.0  # lockstep: longest wait for an expected neighbour state (a dead one never comes)
 HEALTH_EVERY_S = 1.0
@@ -48,38 +51,45 @@ CHANNEL = 8192  # FifoChannel capacity: room for many ticks of states from one c
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", help="built-in scenario name or TOML path")
+    p.add_argument("scenario", nargs="?", help="built-in name or TOML path (default: ask the run's world for it)")
     p.add_argument("--id", type=int, required=True, help="robot id, 0 .. N-1")
     p.add_argument("--run", required=True, type=run_id, help="run id")
     p.add_argument(
         "--drop-states", type=probability, default=0.0, metavar="P",
         help="fault injection: drop each received state message with probability P (seeded; default 0)",
     )
+    p.add_argument(
+        "--start-timeout", type=float, default=120.0, metavar="S",
+        help="without SCENARIO: give up if no world of the run answers within S wall seconds (default 120)",
+    )
     add_zenoh_arguments(p, connect=[DEFAULT_ROUTER])
 
 
 class Robot:
+    """One robot's node: its subscriptions and publishers around a ``Brain`` and an inbox."""
+
     def __init__(
-        self, session: zenoh.Session, scn: Scenario, rid: int, run: str, drops: Drops, log: logging.Logger, drop_states: float = 0.0
+        self, session: zenoh.Session, scn: Scenario, rid: int, run: str, node: Node, start: protocol.Start, drop_states: float = 0.0
     ) -> None:
         self.s = session
         self.scn = scn
         self.id = rid
         self.run = run
-        self.n = scn.robots
-        self.drops = drops
-        self.log = log
+        self.drops = node.drops
+        self.log = node.log
         self.brain = Brain(rid, scn)
-        self.dec = protocol.decoder()
+        self.intake = protocol.Intake(run, scn.robots)
         rt = scn.runtime
         self.R = scn.params.R
         self.margin = rt.subscribe_margin
         self.radius = self.R + rt.subscribe_margin
         self.cell_size = rt.cell_size
         self.realtime = rt.mode == "realtime"
-        self.stale_ns = round(rt.stale_after * 1e9)  # simulated
-        self.drop_p = drop_states
-        self.rng = random.Random(f"zflock-drop:{scn.seed}:{rid}")
+        self.radio = Radio(drop_states, scn.seed, rid)
+        self.rx = RxLog()
+        self.inbox: LockstepInbox | RealtimeInbox = (
+            RealtimeInbox(self.drops, round(rt.stale_after * 1e9)) if self.realtime else LockstepInbox(self.drops)
+        )
         self.congestion = tick_congestion(rt.mode)
         remote = zenoh.Locality.REMOTE
         self.cmd_pub = session.declare_publisher(keys.cmd(run, rid), congestion_control=self.congestion, allowed_destination=remote)
@@ -94,34 +104,27 @@ class Robot:
         self.cell_subs: list[zenoh.Subscriber] = []
         self.sub_at: tuple[float, float] | None = None
         self.finished = ""  # why the run ended for this robot ("" while it goes on)
-        self.status_dec = protocol.decoder()  # the status callback's own: it runs on a Zenoh thread
-        self.status_sub = session.declare_subscriber(keys.status(run), drops.guard(self._on_status, "status"))
+        self.status_intake = protocol.Intake(run)  # the status callback's own: it runs on a Zenoh thread
+        self.status_sub = session.declare_subscriber(keys.status(run), self.drops.guard(self._on_status, "status"))
         self.world_alive = session.liveliness().declare_subscriber(
-            keys.alive_node(run, "world"), drops.guard(self._on_world_alive, "world_alive")
+            keys.alive_node(run, "world"), self.drops.guard(self._on_world_alive, "world_alive")
         )
         self.counters: dict[str, int] = {"ticks": 0, "states_rx": 0, "resubscriptions": 0}
-        # lockstep: states by tick, then sender; None marks a state that arrived and was dropped (fault injection)
-        self.by_tick: dict[int, dict[int, protocol.RobotState | None]] = {}
-        self.expected: set[int] = set()
-        self.latest: dict[int, protocol.RobotState] = {}  # realtime: newest state per sender
+        self.expected: set[int] = set()  # lockstep: whose tick k-1 state the next command waits for
         self.betas: dict[int, list[protocol.ProjectionAgent]] = {}
-        self.rx_senders: list[int] = []
-        self.rx_ticks: list[int] = []
-        self.rx_age: list[int] = []
         self.tick = 0
         self.t_ns = 0
-        st = initial_state(scn)  # subscribe where the scenario puts us, before telling the world we are alive
-        self.resubscribe(float(st.x[rid]), float(st.y[rid]))
+        self.resubscribe(start.x, start.y)  # where we are, before telling the world we are alive
         self.token = session.liveliness().declare_token(keys.alive_robot(run, rid))
 
     # -- world events (callback threads): set a flag, wake the main loop with an empty local odometry
     def _on_status(self, sample: zenoh.Sample) -> None:
         try:
-            msg = protocol.decode(self.status_dec, sample.payload.to_bytes(), run=self.run)
+            msg = self.status_intake.take(str(sample.key_expr), sample.payload.to_bytes())
         except ProtocolError as exc:
-            self.drops.count("status_invalid", str(exc))
+            self.drops.count(f"status_{exc.reason}", str(exc))
             return
-        if isinstance(msg, protocol.WorldStatus) and msg.state in ("done", "aborted"):
+        if msg.state in ("done", "aborted"):
             self.finished = f"world {msg.state}" + (f": {msg.reason}" if msg.reason else "")
             self.waker.wake()
 
@@ -143,7 +146,7 @@ class Robot:
             self.cells[c] = self.s.declare_subscriber(keys.state_cell(self.run, c), zenoh.handlers.FifoChannel(CHANNEL))
         for c in self.cells.keys() - want:
             sub = self.cells.pop(c)
-            self._drain_one(sub, time.time_ns())  # what it already holds is still valid
+            self._drain(sub, time.time_ns())  # what it already holds is still valid
             sub.undeclare()
         self.cell_subs = list(self.cells.values())
         self.sub_at = (x, y)
@@ -173,30 +176,23 @@ class Robot:
         if math.hypot(odom.x - sx, odom.y - sy) > self.margin / 2:
             self.resubscribe(odom.x, odom.y)
 
-    # -- intake
+    # -- receive: every sample through the Intake, then into the inbox
     def take_odom(self, sample: zenoh.Sample) -> protocol.Odometry | None:
         payload = sample.payload.to_bytes()
         if not payload:
             return None  # our own wake-up
         try:
-            msg = protocol.decode(self.dec, payload, run=self.run, robots=self.n)
+            return self.intake.take(str(sample.key_expr), payload)
         except ProtocolError as exc:
-            self.drops.count("odom_invalid", str(exc))
+            self.drops.count(f"odom_{exc.reason}", str(exc))
             return None
-        if not isinstance(msg, protocol.Odometry) or msg.id != self.id:
-            self.drops.count("odom_wrong", f"{type(msg).__name__} id {getattr(msg, 'id', None)}")
-            return None
-        return msg
 
     def drain_betas(self, tick: int) -> None:
         while (sample := self.beta_sub.try_recv()) is not None:
             try:
-                msg = protocol.decode(self.dec, sample.payload.to_bytes(), run=self.run, robots=self.n)
+                msg = self.intake.take(str(sample.key_expr), sample.payload.to_bytes())
             except ProtocolError as exc:
-                self.drops.count("beta_invalid", str(exc))
-                continue
-            if not isinstance(msg, protocol.ProjectionAgents) or msg.id != self.id:
-                self.drops.count("beta_wrong", type(msg).__name__)
+                self.drops.count(f"beta_{exc.reason}", str(exc))
                 continue
             self.betas[msg.tick] = msg.agents
         for t in [t for t in self.betas if t < tick]:
@@ -209,46 +205,30 @@ class Robot:
             return []
         return agents
 
-    def _drain_one(self, sub: zenoh.Subscriber, now_ns: int) -> None:
-        dec, run, n, me = self.dec, self.run, self.n, self.id
+    def _drain(self, sub: zenoh.Subscriber, now_ns: int) -> None:
+        take, inbox, me = self.intake.take, self.inbox, self.id
         while (sample := sub.try_recv()) is not None:
             try:
-                msg = protocol.decode(dec, sample.payload.to_bytes(), run=run, robots=n)
+                msg = take(str(sample.key_expr), sample.payload.to_bytes())
             except ProtocolError as exc:
-                self.drops.count("state_invalid", str(exc))
+                self.drops.count(f"state_{exc.reason}", str(exc))
                 continue
-            if type(msg) is not protocol.RobotState:
-                self.drops.count("state_wrong_type", type(msg).__name__)
+            if msg.id == me:  # our own id on another's key: never ours (we do not hear ourselves)
+                self.drops.count("state_own_id", str(sample.key_expr))
                 continue
-            key = str(sample.key_expr)
-            if msg.id == me or not key.endswith(f"/{msg.id}"):
-                self.drops.count("state_wrong_id", f"{key} carries id {msg.id}")
-                continue
-            keep = not (self.drop_p and self.rng.random() < self.drop_p)
-            if keep:  # an injected drop is a lost message: it stays out of the rx log, as on a lossy radio
-                self.rx_senders.append(msg.id)
-                self.rx_ticks.append(msg.tick)
-                self.rx_age.append(now_ns - msg.sent_ns)
+            delivered = self.radio.delivers()
+            if delivered:  # an injected drop is a lost message: it stays out of the rx log, as on a lossy radio
+                self.rx.add(msg, now_ns)
             else:
                 self.drops.count("injected_drop")
-            if self.realtime:
-                if msg.t_ns - self.t_ns > self.stale_ns:
-                    self.drops.count("state_future", f"robot {msg.id} at t_ns {msg.t_ns}, we are at {self.t_ns}")
-                    continue
-                old = self.latest.get(msg.id)
-                if keep and (old is None or msg.tick >= old.tick):
-                    self.latest[msg.id] = msg
-            elif abs(msg.tick - self.tick) > 1:  # in lockstep only ticks k-1 and k can be on the wire
-                self.drops.count("state_off_tick", f"robot {msg.id} tick {msg.tick} at tick {self.tick}")
-            else:
-                self.by_tick.setdefault(msg.tick, {})[msg.id] = msg if keep else None
+            inbox.add(msg, delivered)
 
     def drain_states(self) -> None:
         now = time.time_ns()
         for sub in self.cell_subs:
-            self._drain_one(sub, now)
+            self._drain(sub, now)
 
-    # -- outputs
+    # -- brain and publish
     def command(self, odom: protocol.Odometry, neighbours: list[protocol.RobotState], agents: list, seq: int) -> None:
         t0 = time.perf_counter_ns()
         d = self.brain.decide(odom, neighbours, agents)
@@ -263,13 +243,11 @@ class Robot:
                 )
             )
         )
+        senders, ticks, ages = self.rx.flush()
         self.rx_pub.put(
-            protocol.encode(
-                protocol.RxLog(run=run, tick=k, t_ns=t_ns, id=rid, senders=self.rx_senders, sender_ticks=self.rx_ticks, age_ns=self.rx_age)
-            )
+            protocol.encode(protocol.RxLog(run=run, tick=k, t_ns=t_ns, id=rid, senders=senders, sender_ticks=ticks, age_ns=ages))
         )
-        self.counters["states_rx"] += len(self.rx_senders)
-        self.rx_senders, self.rx_ticks, self.rx_age = [], [], []
+        self.counters["states_rx"] += len(senders)
         self.counters["ticks"] += 1
 
     def health(self) -> None:
@@ -286,36 +264,32 @@ class Robot:
     # -- the two loops
     def lockstep_tick(self, odom: protocol.Odometry) -> None:
         k = odom.tick
+        self.inbox.tick = k
         self.follow(odom)
         self.drain_betas(k)
         agents = self.agents_for(odom)
         self.drain_states()
         if k > 0 and self.expected:
             self._await_expected(k - 1)
-        held = self.by_tick.pop(k - 1, {}) if k > 0 else {}
-        for t in [t for t in self.by_tick if t < k]:
-            self.drops.count("state_stale", f"{len(self.by_tick[t])} states of tick {t} at tick {k}", len(self.by_tick.pop(t)))
-        neighbours = [s for s in held.values() if s is not None]
+        neighbours = self.inbox.take(k)
         self.command(odom, neighbours, agents, seq=k)
         # Next tick's safety net: who was close enough that it cannot have left our cells by then.
         near = self.R + self.margin / 4
         self.expected = {s.id for s in neighbours if math.hypot(s.x - odom.x, s.y - odom.y) < near}
 
     def _await_expected(self, tick: int) -> None:
-        got = self.by_tick.get(tick, {})
-        if self.expected <= got.keys():
+        if self.inbox.heard(tick, self.expected):
             return
         deadline = time.monotonic() + STATE_WAIT_S
         self.counters["state_waits"] = self.counters.get("state_waits", 0) + 1
         while time.monotonic() < deadline:
             time.sleep(50e-6)  # bounded poll: a state already routed lands within microseconds
             self.drain_states()
-            got = self.by_tick.get(tick, {})
-            if self.expected <= got.keys():
+            if self.inbox.heard(tick, self.expected):
                 return
-        self.drops.count("state_wait_timeout", f"tick {tick}: no state from {sorted(self.expected - got.keys())}")
+        self.drops.count("state_wait_timeout", f"tick {tick}: no state from {self.inbox.missing(tick, self.expected)}")
 
-    def run_lockstep(self, stop: StopSignals) -> None:
+    def run_lockstep(self, stop: runner.StopSignals) -> None:
         last_health = time.monotonic()
         while not self.finished:
             sample = self.odom_sub.try_recv() or stop.recv(self.odom_sub)
@@ -332,7 +306,19 @@ class Robot:
                 self.health()
                 last_health = now
 
-    def run_realtime(self, stop: StopSignals) -> None:
+    def realtime_step(self, odom: protocol.Odometry, seq: int) -> None:
+        self.tick, self.t_ns = odom.tick, odom.t_ns
+        self.inbox.t_ns = odom.t_ns
+        # A beacon every control step, even while the world's tick stands still (its warm-up
+        # holds t = 0): on a lossy radio a state sent once per tick may never arrive.
+        self.follow(odom)
+        self.drain_betas(odom.tick)
+        agents = self.agents_for(odom)
+        self.drain_states()
+        self.command(odom, self.inbox.take(odom.t_ns), agents, seq=seq)
+        self.counters["control_steps"] += 1
+
+    def run_realtime(self, stop: runner.StopSignals) -> None:
         rt = self.scn.runtime
         period = 1.0 / (rt.control_hz * rt.time_scale)  # wall seconds
         odom: protocol.Odometry | None = None
@@ -349,22 +335,7 @@ class Robot:
                 if o is not None and (odom is None or o.tick > odom.tick):
                     odom = o
             if odom is not None:
-                self.tick, self.t_ns = odom.tick, odom.t_ns
-                # A beacon every control step, even while the world's tick stands still (its warm-up
-                # holds t = 0): on a lossy radio a state sent once per tick may never arrive.
-                self.follow(odom)
-                self.drain_betas(odom.tick)
-                agents = self.agents_for(odom)
-                self.drain_states()
-                fresh = []
-                for j in list(self.latest):
-                    s = self.latest[j]
-                    if odom.t_ns - s.t_ns > self.stale_ns:
-                        del self.latest[j]  # also bounds the table as robots pass by
-                    else:
-                        fresh.append(s)
-                self.command(odom, fresh, agents, seq=seq)
-                self.counters["control_steps"] += 1
+                self.realtime_step(odom, seq)
                 seq += 1
             release += period
             now = time.monotonic()
@@ -378,26 +349,34 @@ class Robot:
                 last_health = now
 
 
-def main(conf: zenoh.Config, args: argparse.Namespace, stop: StopSignals) -> int:
+def scenario_and_start(session: zenoh.Session, args: argparse.Namespace, node: Node) -> tuple[Scenario, protocol.Start]:
+    """From the SCENARIO argument (offline use), else from the run's world (``nodes.spec``)."""
+    if args.scenario is None:
+        scn, start = spec.fetch(session, args.run, robot=args.id, timeout_s=args.start_timeout, stop=node.stop, drops=node.drops)
+        return scn, start
     scn = load_scenario(args.scenario)
     if not 0 <= args.id < scn.robots:
         raise ScenarioError(f"--id {args.id}: the scenario has robots 0..{scn.robots - 1}")
-    log = setup_logging(f"robot{args.id}")
-    drops = Drops(log)
+    return scn, spec.start_of(initial_state(scn), args.id)
+
+
+def main(conf: zenoh.Config, args: argparse.Namespace, node: Node) -> int:
     with open_session(conf) as session:
-        robot = Robot(session, scn, args.id, args.run, drops, log, args.drop_states)
-        log.info("robot %d of run %s (%s), %d cells", args.id, args.run, scn.runtime.mode, len(robot.cells))
+        scn, start = scenario_and_start(session, args, node)
+        robot = Robot(session, scn, args.id, args.run, node, start, args.drop_states)
+        node.log.info("robot %d of run %s (%s), %d cells", args.id, args.run, scn.runtime.mode, len(robot.cells))
         try:
-            (robot.run_realtime if robot.realtime else robot.run_lockstep)(stop)
-        except Stopped:
+            (robot.run_realtime if robot.realtime else robot.run_lockstep)(node.stop)
+        except runner.Stopped:
             pass
-        code = 130 if stop.requested and not robot.finished else 0
-        log.info("exit at tick %d: %s; counters %s", robot.tick, robot.finished or "signal", {**robot.counters, **drops.counters})
+        code = 130 if node.stop.requested and not robot.finished else 0
+        node.log.info("exit at tick %d: %s; counters %s", robot.tick, robot.finished or "signal", {**robot.counters, **node.drops.counters})
         robot.health()
         robot.close()
         return code
 
 
 def run(args: argparse.Namespace) -> int:
-    stop = StopSignals()
-    return main(zenoh_config(args), args, stop)
+    if args.id < 0:
+        raise ScenarioError(f"--id {args.id}: robot ids start at 0")
+    return runner.run(args, f"robot{args.id}", main)

@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 import pytest
 
 from zflock import protocol
 from zflock.agent import control
-from zflock.agent.brain import Brain, agents_to_messages
+from zflock.agent.brain import Brain
 from zflock.config import Scenario
 from zflock.layouts import initial_state
 from zflock.world.physics import apply_limits, rk4_step
+from zflock.world.tick import agents_to_messages
 
 
 class Reference(NamedTuple):

@@ -22,10 +22,9 @@ from PIL import Image
 from zflock import keys, protocol, recording
 from zflock.agent.brain import Brain
 from zflock.config import Limits, Timing, load_scenario
-from zflock.world.goals import GoalTracker, check_precondition
+from zflock.layouts import State, initial_state
 from zflock.tools import analyze
-from zflock.layouts import initial_state
-from zflock.layouts import State
+from zflock.world.goals import GoalTracker, check_precondition
 from zflock.world.physics import apply_limits, rk4_step
 from zflock.world.sim import simulate
 
@@ -188,7 +187,9 @@ def test_lockstep_recording_goals_and_exact_loss_counts(tmp_path, dead, skip_odd
     assert a.goals == em.goals, f"{case}: analyze {a.goals} != in-memory {em.goals}"
     c = a.comm
     lost = em.dropped & em.expected
-    assert c["lost"] == len(lost) and c["expected"] == len(em.expected) and len(lost) > 0, f"{case}: {c['lost']}/{c['expected']} vs {len(lost)}/{len(em.expected)}"
+    assert c["lost"] == len(lost) and c["expected"] == len(em.expected) and len(lost) > 0, (
+        f"{case}: {c['lost']}/{c['expected']} vs {len(lost)}/{len(em.expected)}"
+    )
     assert c["received"] == em.deliveries and c["sent"] == sum(em.sent.values()), f"{case}: {c['received']} {c['sent']}"
     assert {r["id"]: r["sent"] for r in c["per_robot"]} == em.sent, case
     by_pair = {(q["receiver"], q["sender"]): q["lost"] for q in c["pairs"] if q["lost"]}
@@ -217,7 +218,10 @@ def test_undecodable_messages_are_counted_and_change_nothing(tmp_path):
                b'{"type":"odom","run":"sim","tick":1,"t_ns":0,"id":0,"x":1e999,"y":0,"theta":0,"v":0,"w":0}',
                b'{"type":"cmd","run":"sim","tick":1,"t_ns":0,"id":0,"u":0,"tau":0}'],
         cmd: [b'{"type":"cmd","run":"elsewhere","tick":1,"t_ns":0,"id":0,"u":99,"tau":0}'],
-        graph: [b'{"type":"graph","run":"sim","tick":3,"t_ns":0,"src":[0,1],"dst":[2]}', b'{"type":"graph","run":"sim","tick":3,"t_ns":0,"src":[40],"dst":[2]}'],
+        graph: [
+            b'{"type":"graph","run":"sim","tick":3,"t_ns":0,"src":[0,1],"dst":[2]}',
+            b'{"type":"graph","run":"sim","tick":3,"t_ns":0,"src":[40],"dst":[2]}',
+        ],
     }
     for topic, payloads in bad.items():
         for payload in payloads:

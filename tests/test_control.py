@@ -10,7 +10,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from zflock.agent import control
+from zflock.agent import bounds, control
 from zflock.config import LawParams
 from zflock.layouts import State
 from zflock.world.physics import rk4_step
@@ -206,7 +206,7 @@ def test_commands_within_the_paper_bounds(inp):
     m = inp["theta"].size
     n = np.bincount(inp["owner"], minlength=m)
     n_obs = np.bincount(inp["beta_owner"], minlength=m)
-    bound_u = control.speed_bound(n, n_obs, P)
+    bound_u = bounds.speed_bound(n, n_obs, P)
     # The leader's own law, used while it senses nothing, is bounded by M1 alone.
     bound_u = np.where(inp["is_leader"] & (n_obs == 0), np.maximum(bound_u, P.M1), bound_u)
     assert np.all(np.abs(cmd.u) <= bound_u * (1 + 1e-12) + 1e-12), f"|u|={np.abs(cmd.u)} bound={bound_u} inputs={inp}"
@@ -214,7 +214,7 @@ def test_commands_within_the_paper_bounds(inp):
     spread = np.abs(theta - cmd.theta_ref)
     np.maximum.at(spread, inp["owner"], np.abs(theta[inp["owner"]] - inp["theta_nb"]))
     ref_ddot = np.where(n_obs > 0, np.bincount(inp["beta_owner"], inp["beta"].theta_ddot, m) / np.maximum(n_obs, 1), 0.0)
-    bound_tau = control.heading_bound(ref_ddot, spread, P)
+    bound_tau = bounds.heading_bound(ref_ddot, spread, P)
     assert np.all(np.abs(cmd.tau) <= bound_tau * (1 + 1e-12) + 1e-12), f"|tau|={np.abs(cmd.tau)} bound={bound_tau} inputs={inp}"
 
 
@@ -287,9 +287,9 @@ def test_projection_on_circle_and_velocity(q, theta, v, radius):
     assert np.allclose(b.velocity, (radius / dist * v)[:, None] * pe, atol=1e-12), "velocity != mu P v e(theta)"
     assert np.allclose(np.abs(b.v), np.hypot(*b.velocity.T), atol=1e-12), "|v_hat| != |velocity|"
     bearing = np.arctan2(*(centre - q)[:, ::-1].T)
-    off = control.wrap_angle(b.theta - bearing)
+    off = bounds.wrap_angle(b.theta - bearing)
     assert np.allclose(np.abs(off), np.pi / 2, atol=1e-9), "heading is the bearing -+ pi/2"
-    assert np.all(np.abs(control.wrap_angle(b.theta - theta)) <= np.pi / 2 + 1e-9), "heading near the robot's"
+    assert np.all(np.abs(bounds.wrap_angle(b.theta - theta)) <= np.pi / 2 + 1e-9), "heading near the robot's"
 
 
 @pytest.mark.parametrize("u, w", [(0.0, 0.0), (0.3, 0.0), (-0.2, 0.4), (0.5, -0.7)])
@@ -317,6 +317,6 @@ def test_projection_rates_match_finite_differences_along_a_trajectory(u, w):
 
 def test_wrap_angle_range():
     x = np.array([-7.0, -math.pi, 0.0, math.pi, 3 * math.pi + 0.1, 100.0])
-    w = control.wrap_angle(x)
+    w = bounds.wrap_angle(x)
     assert np.all((w > -math.pi - 1e-12) & (w <= math.pi + 1e-12))
     assert np.allclose(np.cos(w), np.cos(x)) and np.allclose(np.sin(w), np.sin(x))

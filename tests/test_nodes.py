@@ -13,15 +13,16 @@ import time
 import msgspec
 import pytest
 import zenoh
-from zflock.agent.brain import Brain
-from zflock.agent.node import Robot
-from zflock.layouts import initial_state
-from zflock.world.node import World
 
 from zflock import keys, protocol
+from zflock.agent.brain import Brain
+from zflock.agent.node import Robot
 from zflock.config import load_scenario
+from zflock.layouts import initial_state
+from zflock.nodes import spec
+from zflock.nodes.runner import Drops, Node, StopSignals
 from zflock.recording import INVALID_TOPIC_LEAF, open_recording
-from zflock.nodes.runner import Drops
+from zflock.world.node import World
 
 RUN = "nodetest"
 LOG = logging.getLogger("test_nodes")
@@ -76,13 +77,18 @@ def _odom(i: int, tick: int, st) -> protocol.Odometry:
     )
 
 
+def _robot(session: zenoh.Session, scn, rid: int = 0) -> tuple[Robot, Drops]:
+    drops = Drops(LOG)
+    node = Node(f"robot{rid}", LOG, StopSignals(signals=()), drops)
+    return Robot(session, scn, rid, RUN, node, spec.start_of(initial_state(scn), rid)), drops
+
+
 def test_robot_counts_hostile_states_and_keeps_working(peers):
     a, b = peers
     scn = load_scenario("paper-free")
     st = initial_state(scn)
-    drops = Drops(LOG)
-    robot = Robot(a, scn, 0, RUN, drops, LOG)
-    robot.tick = 1
+    robot, drops = _robot(a, scn)
+    robot.tick = robot.inbox.tick = 1
     cell = keys.cell_of(float(st.x[1]), float(st.y[1]), scn.runtime.cell_size)
     good = protocol.encode(_state(1, 0, st))
 
@@ -90,16 +96,17 @@ def test_robot_counts_hostile_states_and_keeps_working(peers):
         b.put(keys.state(RUN, cell, sender), payload)
 
     # The peers exchange subscriptions asynchronously: send the good state until it is in.
-    _until(lambda: 1 in robot.by_tick.get(0, {}), step=lambda: (put(good), robot.drain_states()), what="a first state")
+    _until(lambda: 1 in robot.inbox.by_tick.get(0, {}), step=lambda: (put(good), robot.drain_states()), what="a first state")
     hostile = [  # (payload, key's robot id, expected drop reason)
-        (b"garbage", 1, "state_invalid"),
+        (b"garbage", 1, "state_malformed"),
         (b"{}", 1, "state_invalid"),
         (b'{"type":"state"}', 1, "state_invalid"),
-        (protocol.encode(_state(1, 0, st, run="other")), 1, "state_invalid"),
-        (good.replace(b'"x":', b'"x":1e999,"_x":'), 1, "state_invalid"),  # x = inf
+        (protocol.encode(_state(1, 0, st, run="other")), 1, "state_wrong_run"),
+        (good.replace(b'"x":', b'"x":1e999,"_x":'), 1, "state_invalid"),  # x = inf: msgspec refuses it as out of range
         (protocol.encode(_odom(1, 0, st)), 1, "state_wrong_type"),
-        (protocol.encode(_state(2, 0, st)), 1, "state_wrong_id"),  # key says robot 1
-        (protocol.encode(_state(0, 0, st)), 0, "state_wrong_id"),  # someone else claiming our id
+        (protocol.encode(_state(2, 0, st)), 1, "state_id_mismatch"),  # key says robot 1
+        (protocol.encode(_state(0, 0, st)), 0, "state_own_id"),  # someone else claiming our id
+        (protocol.encode(msgspec.structs.replace(_state(1, 0, st), id=99)), 99, "state_bad_id"),  # no such robot
         (protocol.encode(msgspec.structs.replace(_state(1, 0, st), tick=2**40)), 1, "state_off_tick"),
     ]
     for payload, sender, _ in hostile:
@@ -111,15 +118,14 @@ def test_robot_counts_hostile_states_and_keeps_working(peers):
            what=f"drop counters {want}, have {drops.counters}")
     assert {k: drops.counters.get(k, 0) for k in want} == want, drops.counters
     put(protocol.encode(_state(1, 1, st)))
-    _until(lambda: 1 in robot.by_tick.get(1, {}), step=robot.drain_states, what="a valid state after the hostile ones")
+    _until(lambda: 1 in robot.inbox.by_tick.get(1, {}), step=robot.drain_states, what="a valid state after the hostile ones")
 
 
 def test_lockstep_robot_uses_exactly_the_previous_ticks_states(peers):
     a, b = peers
     scn = load_scenario("paper-free")
     st = initial_state(scn)
-    drops = Drops(LOG)
-    robot = Robot(a, scn, 0, RUN, drops, LOG)
+    robot, _drops = _robot(a, scn)
     cmds = b.declare_subscriber(keys.cmd(RUN, 0), zenoh.handlers.FifoChannel(64))
     rxs = b.declare_subscriber(keys.rx(RUN, 0), zenoh.handlers.FifoChannel(64))
     senders = [1, 2, 3, 4, 5]
@@ -129,11 +135,11 @@ def test_lockstep_robot_uses_exactly_the_previous_ticks_states(peers):
             cell = keys.cell_of(float(st.x[i]), float(st.y[i]), scn.runtime.cell_size)
             b.put(keys.state(RUN, cell, i), protocol.encode(_state(i, tick, st)))
 
-    robot.tick = 1
-    _until(lambda: set(senders) <= robot.by_tick.get(0, {}).keys(), step=lambda: (put_states(0), robot.drain_states()),
+    robot.tick = robot.inbox.tick = 1
+    _until(lambda: robot.inbox.heard(0, set(senders)), step=lambda: (put_states(0), robot.drain_states()),
            what="tick-0 states of robots 1..5")
     put_states(1)  # a neighbour already at tick 1: must wait for tick 2
-    _until(lambda: set(senders) <= robot.by_tick.get(1, {}).keys(), step=robot.drain_states, what="tick-1 states")
+    _until(lambda: robot.inbox.heard(1, set(senders)), step=robot.drain_states, what="tick-1 states")
     odom = _odom(0, 1, st)
     robot.lockstep_tick(odom)
     cmd = _recv(cmds)
@@ -143,7 +149,7 @@ def test_lockstep_robot_uses_exactly_the_previous_ticks_states(peers):
     assert cmd.neighbours, "robots 1..5 are within range of robot 0 on the paper's circles"
     rx = _recv(rxs)
     assert set(rx.senders) == set(senders) and set(rx.sender_ticks) == {0, 1}, rx
-    assert robot.by_tick.get(1), "the early tick-1 states must be kept for tick 2"
+    assert robot.inbox.by_tick.get(1), "the early tick-1 states must be kept for tick 2"
 
 
 def _recv(sub, timeout_s: float = 5.0):
@@ -160,7 +166,7 @@ def test_world_counts_hostile_commands(peers):
     a, b = peers
     scn = load_scenario("paper-free")
     drops = Drops(LOG)
-    world = World(a, scn, RUN, drops, LOG)
+    world = World(a, scn, RUN, Node("world", LOG, StopSignals(signals=()), drops))
     good = protocol.encode(protocol.Command(run=RUN, tick=0, t_ns=0, id=3, u=0.1, tau=0.2))
     taken: list[protocol.Command] = []
 
@@ -172,13 +178,13 @@ def test_world_counts_hostile_commands(peers):
 
     _until(lambda: taken, step=lambda: (b.put(keys.cmd(RUN, 3), good), pump()), what="a first command")
     hostile = [
-        (3, b"\xff\xfe", "cmd_invalid"),
+        (3, b"\xff\xfe", "cmd_malformed"),
         (3, good.replace(b'"u":0.1', b'"u":1e999'), "cmd_invalid"),
-        (3, good.replace(RUN.encode(), b"elsewhere"), "cmd_invalid"),
-        (3, protocol.encode(protocol.Command(run=RUN, tick=0, t_ns=0, id=99, u=0, tau=0)), "cmd_invalid"),  # id >= N
+        (3, good.replace(RUN.encode(), b"elsewhere"), "cmd_wrong_run"),
+        (99, protocol.encode(protocol.Command(run=RUN, tick=0, t_ns=0, id=99, u=0, tau=0)), "cmd_bad_id"),  # id >= N
         (3, protocol.encode(protocol.Command(run=RUN, tick=0, t_ns=0, id=4, u=0, tau=0)), "cmd_id_mismatch"),
         (3, protocol.encode(protocol.Graph(run=RUN, tick=0, t_ns=0)), "cmd_wrong_type"),
-        (3, good.replace(b'"neighbours":[]', b'"neighbours":[1]'), "cmd_invalid"),  # lists of unequal length
+        (3, good.replace(b'"neighbours":[]', b'"neighbours":[1]'), "cmd_inconsistent"),  # lists of unequal length
     ]
     n_before = len(taken)
     for rid, payload, _ in hostile:
@@ -225,3 +231,31 @@ def test_recorder_process_keeps_hostile_samples_apart(tmp_path):
     assert topics.count(invalid) == len(bad), f"invalid samples kept: {topics.count(invalid)} of {len(bad)}"
     assert topics.count(keys.channel(keys.odom(RUN, 1))) == 1, topics
     assert topics.count(keys.status(RUN)) == 2, topics
+
+
+def test_the_scenario_service_answers_what_the_world_runs(peers):
+    """``spec.serve`` on one session, ``spec.fetch`` on another: the scenario back equal, robot I's
+    current state with ``?id=I``, a bad id refused and counted, and no world is a clear error."""
+    from zflock.errors import LaunchError
+
+    a, b = peers
+    scn = load_scenario("paper-obstacle", seed=7, duration=3.0)
+    now = initial_state(scn)._replace(x=initial_state(scn).x + 100.0)  # "the body moved": not X_0
+    server_drops, client_drops = Drops(LOG), Drops(LOG)
+    q = spec.serve(a, RUN, scn, lambda: now, server_drops)
+    stop = StopSignals(signals=())  # the flag without taking over the test process's signals
+    try:
+        got, start = spec.fetch(b, RUN, robot=4, timeout_s=10, stop=stop, drops=client_drops)
+        assert got == scn, "the scenario came back different"
+        assert start == spec.start_of(now, 4) and start.x == now.x[4], start
+        got, none = spec.fetch(b, RUN, robot=None, timeout_s=10, stop=stop, drops=client_drops)
+        assert got == scn and none is None
+        replies = list(b.get(keys.scenario(RUN) + "?id=99", timeout=5))
+        assert replies and replies[0].err is not None, "a robot id outside the flock must be refused"
+        assert server_drops.counters.get("spec_bad_id") == 1, server_drops.counters
+    finally:
+        q.undeclare()
+    t0 = time.monotonic()
+    with pytest.raises(LaunchError, match="no world of run"):
+        spec.fetch(b, "nobody-here", robot=0, timeout_s=0.5, stop=stop, drops=client_drops)
+    assert time.monotonic() - t0 < 5, "fetch must give up at its timeout"

@@ -146,3 +146,60 @@ def test_cells_in_range_cover_the_disc_and_nothing_far(x, y, radius, cell, ang, 
         nx = min(max(x, cx * cell), (cx + 1) * cell)
         ny = min(max(y, cy * cell), (cy + 1) * cell)
         assert math.hypot(nx - x, ny - y) <= radius + 1e-9, f"cell {cx, cy} is farther than {radius} from {x, y}"
+
+
+# --------------------------------------------------------------------------- Intake: the one way in
+
+
+INTAKE_CASES = {  # name -> (key, payload, reason)
+    "odom on a cmd key": (keys.cmd(RUN, 2), protocol.encode(_odom()), "wrong_type"),
+    "key names robot 3, message robot 2": (keys.odom(RUN, 3), protocol.encode(_odom()), "id_mismatch"),
+    "key of another run": (keys.odom("elsewhere", 2), protocol.encode(_odom()), "wrong_run"),
+    "message of another run": (keys.odom(RUN, 2), protocol.encode(_odom(run="elsewhere")), "wrong_run"),
+    "not a data key": (f"zflock/{RUN}/robot/2/launch", protocol.encode(_odom()), "bad_key"),
+    "robot id not a number": (f"zflock/{RUN}/robot/-2/odom", protocol.encode(_odom()), "bad_key"),
+    "health of another node": (keys.health(RUN, "world"), protocol.encode(SAMPLES[7]), "id_mismatch"),
+    "id beyond the flock": (keys.odom(RUN, 12), protocol.encode(_odom(id=12)), "bad_id"),
+    "garbage": (keys.odom(RUN, 2), b"\xff garbage", "malformed"),
+    "lists of unequal length": (keys.graph(RUN), HOSTILE["graph length mismatch"], "inconsistent"),
+    "beta with an infinite agent": (keys.beta(RUN, 4), HOSTILE["beta non-finite"], "invalid"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(INTAKE_CASES))
+def test_intake_refuses_with_the_reason(name: str) -> None:
+    key, payload, reason = INTAKE_CASES[name]
+    with pytest.raises(ProtocolError) as info:
+        protocol.Intake(RUN, robots=10).take(key, payload)
+    assert info.value.reason == reason, f"{name}: {key} {payload[:80]!r} -> {info.value.reason} ({info.value}), expected {reason}"
+
+
+def _key_of(msg: protocol.Message) -> str:
+    return {
+        protocol.Odometry: lambda m: keys.odom(RUN, m.id), protocol.RobotState: lambda m: keys.state(RUN, (0, 0), m.id),
+        protocol.ProjectionAgents: lambda m: keys.beta(RUN, m.id), protocol.Command: lambda m: keys.cmd(RUN, m.id),
+        protocol.RxLog: lambda m: keys.rx(RUN, m.id), protocol.Graph: lambda m: keys.graph(RUN),
+        protocol.WorldStatus: lambda m: keys.status(RUN), protocol.Health: lambda m: keys.health(RUN, m.node),
+        protocol.RunSpec: lambda m: keys.scenario(RUN),
+    }[type(msg)](msg)
+
+
+SPEC = protocol.RunSpec(run=RUN, tick=0, t_ns=0, scenario="seed = 1\n", start=[protocol.Start(id=3, x=1, y=2, theta=3, v=4, w=5)])
+
+
+@pytest.mark.parametrize("msg", [*SAMPLES, SPEC], ids=lambda m: type(m).__name__)
+def test_intake_takes_every_message_on_its_own_key(msg: protocol.Message) -> None:
+    key = _key_of(msg)
+    assert protocol.Intake(RUN, robots=10).take(key, protocol.encode(msg)) == msg, key
+    assert set(protocol.KIND_TYPES.values()) == set(protocol.MESSAGE_TYPES), "a message type no key carries"
+
+
+def test_key_parse_round_trips_every_builder() -> None:
+    assert keys.parse(keys.state(RUN, (-3, 4), 12)) == keys.KeyInfo(RUN, "state", 12)
+    assert keys.parse(keys.cmd(RUN, 7)) == keys.KeyInfo(RUN, "cmd", 7)
+    assert keys.parse(keys.scenario(RUN)) == keys.KeyInfo(RUN, "scenario", None)
+    assert keys.parse(keys.health(RUN, "robot3")) == keys.KeyInfo(RUN, "health", None, "robot3")
+    for bad in ("zflock", f"zflock/{RUN}", f"zflock/{RUN}/robot/1", f"zflock/{RUN}/state/0/0/x", f"other/{RUN}/world/graph",
+                f"zflock/{RUN}/robot/123456789/odom", f"zflock/{RUN}/alive/robot/1"):
+        with pytest.raises(ValueError):
+            keys.parse(bad)

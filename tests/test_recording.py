@@ -27,7 +27,6 @@ from zflock.config import Obstacle, Timing, load_scenario
 from zflock.errors import RecordingError
 from zflock.world.sim import simulate
 
-
 RUN = "rec"
 
 
@@ -99,7 +98,8 @@ def test_channels_counts_and_schemas_with_plain_mcap_reader(sim_file):
             schema = summary.schemas[c.schema_id]
             assert schema.encoding == "jsonschema" and c.message_encoding == "json", f"{c.topic}: {schema.encoding}/{c.message_encoding}"
             validators[cid] = jsonschema.Draft202012Validator(json.loads(schema.data))
-            assert not _foxglove_problems(json.loads(schema.data)), f"{c.topic}: Foxglove cannot parse {schema.name}: {_foxglove_problems(json.loads(schema.data))}"
+            problems = _foxglove_problems(json.loads(schema.data))
+            assert not problems, f"{c.topic}: Foxglove cannot parse {schema.name}: {problems}"
         seen: dict[str, int] = {}
         for _schema, channel, message in reader.iter_messages(log_time_order=False):
             doc = json.loads(message.data)

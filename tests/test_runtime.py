@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -21,9 +22,6 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
-from zflock.tools.analyze import analyze
-from zflock.tools.launcher import ROBOT_NICE
-from zflock.world.sim import simulate
 
 from zflock import keys, protocol
 from zflock.config import (
@@ -35,6 +33,9 @@ from zflock.config import (
     to_toml,
 )
 from zflock.recording import open_recording
+from zflock.tools.analyze import analyze
+from zflock.tools.launcher import ROBOT_NICE
+from zflock.world.sim import simulate
 
 CLI = [sys.executable, "-m", "zflock.tools.cli"]
 
@@ -190,6 +191,37 @@ def test_lockstep_paper_obstacle_equals_sim(tmp_path):
     check_equals_sim(load_scenario(path), [run], "paper-obstacle 2 s")
 
 
+def test_a_robot_joins_from_another_machine_with_no_scenario_file(tmp_path):
+    """``zflock run --local-robots 14`` starts 0..13; robot 14 joins as the printed command says,
+    from another working directory with no scenario file (it asks the world over Zenoh); the
+    run completes and equals ``zflock sim``."""
+    path = write_scenario(tmp_path / "free.toml", load_scenario("paper-free"), duration=2.0)
+    out, elsewhere = tmp_path / "out", tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    err_path = tmp_path / "launcher.err"
+    with open(err_path, "wb") as err:
+        launcher = subprocess.Popen([*CLI, "run", str(path), "--local-robots", "14", "--out", str(out), "--json"], stdout=subprocess.PIPE, stderr=err)
+    robot = None
+    try:
+        hint = until(lambda: re.search(r"zflock agent --id I --run (\S+) -e (\S+)", err_path.read_text()), 60, "the launcher's join command")
+        env = {k: v for k, v in os.environ.items() if k != "ZENOH_CONFIG"}
+        robot = subprocess.Popen(
+            [*CLI, "agent", "--id", "14", "--run", hint.group(1), "-e", hint.group(2)],
+            cwd=elsewhere, env=env, stdout=open(tmp_path / "robot14.log", "wb"), stderr=subprocess.STDOUT,
+        )
+        stdout, _ = launcher.communicate(timeout=240)
+        assert launcher.returncode == 0, f"zflock run --local-robots 14: rc {launcher.returncode}\n{err_path.read_text()[-3000:]}"
+        assert robot.wait(timeout=30) == 0, f"robot 14: rc {robot.returncode}\n{(tmp_path / 'robot14.log').read_text()[-2000:]}"
+    finally:
+        for p in (launcher, robot):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    assert not any(elsewhere.iterdir()), f"the remote robot left files: {list(elsewhere.iterdir())}"
+    assert json.loads(stdout)["robots"] == 15
+    check_equals_sim(load_scenario(path), [next(out.iterdir())], "paper-free 2 s, robot 14 joined remotely")
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(3600)
 @pytest.mark.parametrize("name", ["paper-free", "paper-obstacle"])
@@ -279,9 +311,9 @@ def test_killed_robot_is_noticed_the_rest_go_on_it_rejoins_and_ctrl_c_cleans_up(
     try:
         world = until(lambda: next((p for p in children_of(launcher.pid) if "world" in cmdline(p)), None), 60, "the world process")
         argv = cmdline(world)
-        run_id, endpoint, scenario = argv[argv.index("--run") + 1], argv[argv.index("-e") + 1], argv[argv.index("world") + 1]
+        run_id, endpoint = argv[argv.index("--run") + 1], argv[argv.index("-e") + 1]
         kids = children_of(launcher.pid)
-        nices = {" ".join(cmdline(p)[3:5]): nice_of(p) for p in kids}
+        nices = {" ".join(cmdline(p)[3:]): nice_of(p) for p in kids}  # the whole command line: one entry per robot
         assert all((v == ROBOT_NICE) == k.startswith("agent") for k, v in nices.items()), f"niceness by process: {nices}"
         victim = next(p for p in kids if "agent" in cmdline(p) and cmdline(p)[cmdline(p).index("--id") + 1] == "2")
         conf = zenoh.Config()
@@ -304,8 +336,8 @@ def test_killed_robot_is_noticed_the_rest_go_on_it_rejoins_and_ctrl_c_cleans_up(
             assert death.wall_ns - killed_ns < 1e9, f"the world noticed robot 2's death after {(death.wall_ns - killed_ns) / 1e9:.3f} s"
             until(lambda: pump()[-1].tick > death.tick + 200, 60, "ticks going on without robot 2")
             before_restart = statuses[-1].tick
-            restarted = subprocess.Popen(
-                [*CLI, "agent", scenario, "--run", run_id, "--id", "2", "-e", endpoint],
+            restarted = subprocess.Popen(  # no scenario file: it asks the world, and starts where its body is now
+                [*CLI, "agent", "--run", run_id, "--id", "2", "-e", endpoint],
                 stdout=open(tmp_path / "robot2-again.log", "wb"), stderr=subprocess.STDOUT,
             )
             back = until(lambda: next((m for m in pump() if m.tick > death.tick and 2 in m.alive), None), 60, "robot 2 alive again")

@@ -17,11 +17,10 @@ from mcap.reader import make_reader
 from zflock import protocol
 from zflock.config import load_scenario, parse_scenario
 from zflock.errors import ScenarioError
-from zflock.world.goals import GoalTracker, check_precondition
+from zflock.layouts import State, initial_state
 from zflock.recording import Recorder, RunInfo
 from zflock.world import sim
-from zflock.layouts import initial_state
-from zflock.layouts import State
+from zflock.world.goals import GoalTracker, check_precondition
 
 # A small flock that exercises everything the model has: two obstacles sensed for hundreds of
 # ticks, a leader, a rotating reference, and fast robots with a tight u limit, so that edges

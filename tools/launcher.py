@@ -2,7 +2,8 @@
 
 Every node is its own OS process (``python -m zflock.tools.cli <node> ...``) in its own process
 group, with its log in ``<run folder>/logs/``; the run folder (fresh, under ``--out``, default
-``runs/``) also holds the effective ``scenario.toml`` and ``run.mcap``. Progress is shown in
+``runs/``) also holds the effective ``scenario.toml`` and ``run.mcap``. The world reads that
+file; robots and recorder get the scenario from the world over Zenoh (``zflock.nodes.spec``). Progress is shown in
 simulated seconds from the world's status. At the end — or on Ctrl-C/SIGTERM — the world is
 stopped first (it tells the robots and the recorder), then every process group gets SIGTERM and,
 after a bound, SIGKILL; children also die with the launcher (PR_SET_PDEATHSIG). Then the goals
@@ -11,7 +12,8 @@ are printed from the recording by ``zflock.tools.analyze`` (``--json``: as ``zfl
 ``--connect ENDPOINT`` uses a router that is already running (e.g. ``zflock router -l
 tcp/0.0.0.0:7447`` on a machine the robots can reach) instead of starting one; with
 ``--local-robots K`` only robots 0..K-1 start here and the world waits for the others, which
-other machines start with the printed ``zflock agent`` command.
+other machines start with the printed ``zflock agent --id I --run RUN -e ENDPOINT`` command
+(no scenario file needed there).
 """
 
 from __future__ import annotations
@@ -34,8 +36,8 @@ from tqdm import tqdm
 from zflock import keys, protocol
 from zflock.config import Scenario, load_scenario, to_toml
 from zflock.errors import LaunchError, ProtocolError, ScenarioError
-from zflock.zenoh_cli import add_zenoh_arguments, open_session, zenoh_config
 from zflock.nodes.runner import Stopped, StopSignals, probability
+from zflock.zenoh_cli import add_zenoh_arguments, open_session, zenoh_config
 
 ROUTER_UP_S = 15.0  # the router must accept connections within this
 STOP_WORLD_S = 10.0  # the world announces the end and waits for the robots (bounded by its own linger)
@@ -270,16 +272,17 @@ def run(args: argparse.Namespace) -> int:
             endpoint = args.connect
         else:
             _router, endpoint = start_router(launch)
-        common = [str(scenario_path), "--run", run_id, "-e", endpoint]
+        # Only the world reads the scenario file; robots and recorder ask the world for it over Zenoh.
+        common = ["--run", run_id, "-e", endpoint]
         recorder = launch.start("recorder", ["record", *common, "--out", str(mcap)])
         local = scn.robots if args.local_robots is None else args.local_robots
         drop = ["--drop-states", repr(args.drop_states)] if args.drop_states else []
         robots = [launch.start(f"robot{i}", ["agent", *common, "--id", str(i), *drop], robot=True) for i in range(local)]
-        world = launch.start("world", ["world", *common])
+        world = launch.start("world", ["world", str(scenario_path), *common])
         print(f"zflock run: {run_id}: {scn.name}, {scn.robots} robots, {scn.runtime.mode}, {scn.timing.duration:g} s -> {folder}", file=sys.stderr)
         if local < scn.robots:
             print(f"zflock run: waiting for robots {local}..{scn.robots - 1}: start each with\n"
-                  f"  zflock agent {scenario_path} --run {run_id} -e {endpoint} --id I", file=sys.stderr)
+                  f"  zflock agent --id I --run {run_id} -e {endpoint}", file=sys.stderr)
         with open_session(client_config(endpoint)) as session:
             status = progress_loop(session, scn, run_id, launch, world, stop, sys.stderr.isatty())
         if world.proc.returncode != 0:

@@ -16,10 +16,11 @@ from pathlib import Path
 import msgspec
 
 from zflock import config, keys
-from zflock.world import goals as metrics
 from zflock.errors import ScenarioError
 from zflock.recording import Recorder, RunInfo
+from zflock.world import goals as metrics
 from zflock.world.sim import simulate
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help=f"built-in name ({', '.join(config.builtin_names())}) or a TOML file")

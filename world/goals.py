@@ -24,11 +24,12 @@ import math
 import msgspec
 import numpy as np
 
-from zflock.agent import control
+from zflock.agent import bounds, control
 from zflock.config import Scenario
-from zflock.world.neighbours import connected as graph_connected
-from zflock.world.neighbours import min_distance, pairs_within
 from zflock.layouts import State
+from zflock.world.neighbours import connected as graph_connected
+from zflock.world.neighbours import min_distance
+from zflock.world.tick import initial_graph
 
 HEADING_TOL_RAD = 0.01
 SPEED_TOL = 0.01
@@ -68,22 +69,14 @@ class Goals(msgspec.Struct, kw_only=True):
     duration_s: float
 
 
-def initial_graph(scn: Scenario, state0: State) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """G(0) by rule 1 (eps1 < r < R - eps2): undirected pairs i < j and their distances."""
-    p = scn.params
-    i, j, r = pairs_within(state0.q, p.R)
-    keep = (r > p.eps1) & (r < p.R - p.eps2)
-    return i[keep], j[keep], r[keep]
-
-
 def check_precondition(scn: Scenario, state0: State) -> Precondition:
     p = scn.params
     n = state0.x.shape[0]
     i, j, r = initial_graph(scn, state0)
     conn = graph_connected(n, i, j)
     # V1 = 1/2 sum_i sum_{j in N_i} U: each undirected edge appears twice in the double sum.
-    v1_0 = control.lyapunov_v1(np.concatenate([r, r]), state0.v, p)
-    v1max = control.v1_max(state0.v, p)
+    v1_0 = bounds.lyapunov_v1(np.concatenate([r, r]), state0.v, p)
+    v1max = bounds.v1_max(state0.v, p)
     warnings = []
     if not conn:
         warnings.append("G(0) is not connected: the theorem's cohesion guarantee does not apply")
@@ -156,26 +149,41 @@ class GoalTracker:
         bookkeeping and most connectivity checks; None lets the tracker find out itself.
         ``d_min`` may pass this tick's exact minimum pairwise distance if the caller has it.
         """
-        p = self.p
         n = state.x.shape[0]
         self.n = n
         t_s = t_ns * 1e-9
-        next_t = t_s + self.dt
         self.ticks += 1
         self.last_t_s = t_s
+        self._convergence(state, t_s, t_s + self.dt)
+        self._distances(state, d_min)
+        if tick >= 1 and self.graph_ok:
+            self._connectivity(n, src, dst, edges_removed)
+        if u.size:
+            self.max_u = max(self.max_u, float(np.max(np.abs(u))))
+            self.max_tau = max(self.max_tau, float(np.max(np.abs(tau))))
+        if beta_theta_ddot is not None and beta_theta_ddot.size:
+            self.max_ref_ddot = max(self.max_ref_ddot, float(np.max(np.abs(beta_theta_ddot))))
+        self.clips_u += clipped_u
+        self.clips_tau += clipped_tau
 
+    def _convergence(self, state: State, t_s: float, next_t: float) -> None:
+        """Headings to theta_r(t) and speeds to one value: a violation now moves the times past it."""
+        p = self.p
         theta_r = p.theta_r + p.theta_r_rate * t_s
         if _any_heading_off(state.theta - theta_r):
             self.heading_bad_until = next_t
             self.heading_ok_now = False
         else:
             self.heading_ok_now = True
-        if n and float(state.v.max() - state.v.min()) >= SPEED_TOL:
+        if state.v.size and float(state.v.max() - state.v.min()) >= SPEED_TOL:
             self.speed_bad_until = next_t
             self.speed_ok_now = False
         else:
             self.speed_ok_now = True
 
+    def _distances(self, state: State, d_min: float | None) -> None:
+        """Pairwise minimum (collisions below r0) and clearance to the obstacles' surfaces."""
+        p = self.p
         q = state.q
         dm = min_distance(q, p.R) if d_min is None else d_min
         self.d_min = min(self.d_min, dm)
@@ -189,26 +197,19 @@ class GoalTracker:
             if c <= 0:
                 self.contacts += 1
 
-        if tick >= 1 and self.graph_ok:
-            first = not self.graph_seen
-            self.graph_seen = True
-            if edges_removed is None:
-                keys = np.unique(np.minimum(src, dst) * n + np.maximum(src, dst))
-                removed = self.prev_edges is None or np.setdiff1d(self.prev_edges, keys, assume_unique=True).size > 0
-                self.prev_edges = keys
-            else:
-                removed = edges_removed
-                self.prev_edges = None  # not kept while the caller vouches: a later unhinted tick checks fully
-            if removed or first:
-                self.graph_ok = graph_connected(n, src, dst)
-
-        if u.size:
-            self.max_u = max(self.max_u, float(np.max(np.abs(u))))
-            self.max_tau = max(self.max_tau, float(np.max(np.abs(tau))))
-        if beta_theta_ddot is not None and beta_theta_ddot.size:
-            self.max_ref_ddot = max(self.max_ref_ddot, float(np.max(np.abs(beta_theta_ddot))))
-        self.clips_u += clipped_u
-        self.clips_tau += clipped_tau
+    def _connectivity(self, n: int, src: np.ndarray, dst: np.ndarray, edges_removed: bool | None) -> None:
+        """Connected from tick 1 on: checked in full only when an edge may have gone (adding cannot disconnect)."""
+        first = not self.graph_seen
+        self.graph_seen = True
+        if edges_removed is None:
+            keys = np.unique(np.minimum(src, dst) * n + np.maximum(src, dst))
+            removed = self.prev_edges is None or np.setdiff1d(self.prev_edges, keys, assume_unique=True).size > 0
+            self.prev_edges = keys
+        else:
+            removed = edges_removed
+            self.prev_edges = None  # not kept while the caller vouches: a later unhinted tick checks fully
+        if removed or first:
+            self.graph_ok = graph_connected(n, src, dst)
 
     def result(self) -> Goals:
         p = self.p
@@ -220,8 +221,8 @@ class GoalTracker:
             connected=self.graph_ok,
             max_abs_u=self.max_u,
             max_abs_tau=self.max_tau,
-            bound_u=float(control.speed_bound(max(n - 1, 0), self.obs_r.size, p)),
-            bound_tau=float(control.heading_bound(self.max_ref_ddot, 2 * math.pi, p)),
+            bound_u=float(bounds.speed_bound(max(n - 1, 0), self.obs_r.size, p)),
+            bound_tau=float(bounds.heading_bound(self.max_ref_ddot, 2 * math.pi, p)),
             obstacle_clearance=self.clearance if self.obs_r.size else None,
             robots=n,
             ticks=self.ticks,
@@ -245,12 +246,12 @@ def _any_heading_off(dev: np.ndarray) -> bool:
     if dev.size == 0:
         return False
     if float(np.max(np.abs(dev))) > 1e6:
-        return bool(np.any(np.abs(control.wrap_angle(dev)) >= HEADING_TOL_RAD))
+        return bool(np.any(np.abs(bounds.wrap_angle(dev)) >= HEADING_TOL_RAD))
     cheap = np.abs(np.remainder(dev + math.pi, 2.0 * math.pi) - math.pi)
     if np.any(cheap >= HEADING_TOL_RAD + 1e-6):
         return True
     unsure = dev[cheap > HEADING_TOL_RAD - 1e-6]
-    return bool(np.any(np.abs(control.wrap_angle(unsure)) >= HEADING_TOL_RAD))
+    return bool(np.any(np.abs(bounds.wrap_angle(unsure)) >= HEADING_TOL_RAD))
 
 
 def _round_t(t: float | None) -> float | None:

@@ -3,8 +3,12 @@
 Per tick k it sends robot i its projection agents (``beta``, only when it senses an obstacle)
 and then its ``odom`` (true state X_k[i] and the commands applied over the last step), takes
 each live robot's ``cmd``, publishes the ``graph`` of the commands' neighbour lists, clips with
-``physics.apply_limits`` and integrates ``physics.rk4_step``. ``status`` goes waiting ->
-running -> done (or aborted) and is re-published whenever the set of live robots changes.
+``physics.apply_limits`` and integrates ``physics.rk4_step`` (all of it ``world.tick``, which
+``zflock sim`` shares). ``status`` goes waiting -> running -> done (or aborted) and is
+re-published whenever the set of live robots changes. It parses the scenario once and serves it
+(``nodes.spec.serve``) from start-up to its end, with robot I's current true state on ``?id=I``.
+Every command sample goes through one ``protocol.Intake``; a refused one is counted as
+``cmd_<reason>``.
 
 Robots are alive while their liveliness token (``keys.alive_robot``) is; a robot that dies
 (process killed: the token's DELETE arrives within milliseconds) is dropped from the wait and
@@ -31,18 +35,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
-from zflock.agent import control
-from zflock.agent.brain import agents_to_messages
-from zflock.layouts import initial_state
-from zflock.world.neighbours import pairs_within
-from zflock.layouts import State
-from zflock.world.physics import apply_limits, rk4_step
 
 from zflock import keys, protocol
 from zflock.config import Scenario, load_scenario
 from zflock.errors import ProtocolError
-from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session, zenoh_config
-from zflock.nodes.runner import Drops, Stopped, StopSignals, Waker, run_id, setup_logging, tick_congestion
+from zflock.layouts import State, initial_state
+from zflock.nodes import runner, spec
+from zflock.nodes.runner import Node, Stopped, Waker, run_id, tick_congestion
+from zflock.world import tick
+from zflock.world.tick import tick_time_ns
+from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session
 
 WAKE = "wake"  # robot id chunk of the world's local wake-up key (never a number, so never a robot)
 STATUS_EVERY_S = 0.1  # progress status while running [wall s]
@@ -101,21 +103,30 @@ class Liveness:
 
 
 class World:
-    def __init__(self, session: zenoh.Session, scn: Scenario, run: str, drops: Drops, log: logging.Logger) -> None:
+    """The world of run ``run``: its Zenoh declarations, the true state, and the two clocks."""
+
+    def __init__(self, session: zenoh.Session, scn: Scenario, run: str, node: Node) -> None:
         self.s = session
         self.scn = scn
         self.run = run
         self.n = scn.robots
-        self.drops = drops
-        self.log = log
-        self.dec = protocol.decoder()
+        self.drops = drops = node.drops
+        self.log = node.log
+        self.stop = node.stop
         self.realtime = scn.runtime.mode == "realtime"
         # Realtime integrates at world_hz; lockstep at the scenario's dt.
         self.dt = 1.0 / scn.runtime.world_hz if self.realtime else scn.timing.dt
         self.ticks = round(scn.timing.duration / self.dt)
-        self.live = Liveness(self.n)
         self.tick = 0
         self.t_ns = 0
+        # The latest true state the loop produced (X_0 until the run starts). The scenario
+        # queryable's callback thread reads it: the loop only ever replaces it, never mutates it.
+        self.state: State = initial_state(scn)
+        self.applied = tick.nothing_applied(self.n)  # over the step that led to ``state``
+        self.spec_q = spec.serve(session, run, scn, self.current_state, drops)
+        self.intake = protocol.Intake(run, self.n)
+        self.obstacles = tick.Obstacles(scn)
+        self.live = Liveness(self.n)
         cc = tick_congestion(scn.runtime.mode)
         self.odom_pub = [session.declare_publisher(keys.odom(run, i), congestion_control=cc) for i in range(self.n)]
         self.beta_pub = [session.declare_publisher(keys.beta(run, i), congestion_control=cc) for i in range(self.n)]
@@ -130,10 +141,13 @@ class World:
             f"{keys.run_prefix(run)}/alive/**", drops.guard(self._on_alive, "alive"), history=True
         )
         self.token = session.liveliness().declare_token(keys.alive_node(run, "world"))
-        self.obs_c = np.array([[o.x, o.y] for o in scn.obstacles], dtype=float).reshape(-1, 2)
-        self.obs_r = np.array([o.radius for o in scn.obstacles], dtype=float)
         self.counters: dict[str, int] = {"ticks": 0, "cmds": 0, "deaths": 0, "births": 0}
         self._stop_watchdog = threading.Event()
+        self._last_status = self._last_health = 0.0
+
+    def current_state(self) -> State:
+        """The latest true state, for the scenario queryable (called from Zenoh's thread)."""
+        return self.state
 
     # -- liveliness and wake-ups
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -158,64 +172,28 @@ class World:
         )
         self.health_pub.put(protocol.encode(msg))
 
-    def _agents(self, st: State, u_app: np.ndarray) -> list[list[protocol.ProjectionAgent]]:
-        """Each robot's sensed projection agents, sorted by obstacle (empty lists without obstacles)."""
-        n, m = self.n, self.obs_r.size
-        if m == 0:
-            return [[] for _ in range(n)]
-        owner = np.repeat(np.arange(n), m)
-        obs = np.tile(np.arange(m), n)
-        beta = control.project_on_circle(
-            st.q[owner], st.theta[owner], st.v[owner], st.w[owner], u_app[owner], self.obs_c[obs], self.obs_r[obs]
-        )
-        sensed = beta.distance < self.scn.params.sensing_range
-        out: list[list[protocol.ProjectionAgent]] = [[] for _ in range(n)]
-        if sensed.any():
-            msgs = agents_to_messages(control.ProjectionAgents(*(f[sensed] for f in beta)), obs[sensed])
-            for i, a in zip(owner[sensed].tolist(), msgs):
-                out[i].append(a)
-        return out
-
-    def publish_tick(self, st: State, u_app: np.ndarray, tau_app: np.ndarray, clip_u: np.ndarray, clip_tau: np.ndarray) -> None:
+    def publish_tick(self) -> None:
         """beta (sensing robots) then odom, for every robot, live or not (a dead robot's body still moves)."""
-        run, k, t_ns = self.run, self.tick, self.t_ns
-        agents = self._agents(st, u_app)
-        x, y, th, v, w = (a.tolist() for a in st)
-        ua, ta, cu, ct = u_app.tolist(), tau_app.tolist(), clip_u.tolist(), clip_tau.tolist()
+        st, applied = self.state, self.applied
+        betas, odoms = tick.robot_messages(self.run, self.tick, self.t_ns, st, applied, self.obstacles.sense(st, applied.u))
         enc = protocol.encode
-        for i in range(self.n):
-            if agents[i]:
-                self.beta_pub[i].put(enc(protocol.ProjectionAgents(run=run, tick=k, t_ns=t_ns, id=i, agents=agents[i])))
-            self.odom_pub[i].put(
-                enc(
-                    protocol.Odometry(
-                        run=run, tick=k, t_ns=t_ns, id=i, x=x[i], y=y[i], theta=th[i], v=v[i], w=w[i],
-                        u=ua[i], tau=ta[i], u_clipped=cu[i], tau_clipped=ct[i], beta_count=len(agents[i]),
-                    )
-                )
-            )
+        for i, odom in enumerate(odoms):
+            beta = betas.get(i)
+            if beta is not None:
+                self.beta_pub[i].put(enc(beta))
+            self.odom_pub[i].put(enc(odom))
 
     # -- commands
     def take(self, sample: zenoh.Sample) -> protocol.Command | None:
-        """A valid command from a sample, or None (a wake-up, or a counted drop)."""
+        """A valid command from a sample, or None (a wake-up, or a drop counted as ``cmd_<reason>``)."""
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
         if not payload and key == self.waker.key:
             return None
         try:
-            msg = protocol.decode(self.dec, payload, run=self.run, robots=self.n)
+            msg = self.intake.take(key, payload)
         except ProtocolError as exc:
-            self.drops.count("cmd_invalid", f"{key}: {exc}")
-            return None
-        if not isinstance(msg, protocol.Command):
-            self.drops.count("cmd_wrong_type", f"{key}: {type(msg).__name__}")
-            return None
-        try:
-            key_id = keys.robot_id_from_key(key)
-        except ValueError:
-            key_id = -1
-        if key_id != msg.id:
-            self.drops.count("cmd_id_mismatch", f"{key} carries id {msg.id}")
+            self.drops.count(f"cmd_{exc.reason}", f"{key}: {exc}")
             return None
         self.counters["cmds"] += 1
         return msg
@@ -229,7 +207,7 @@ class World:
         return born, died
 
     # -- start
-    def wait_for_start(self, stop: StopSignals, need_recorder: bool, timeout_s: float) -> bool:
+    def wait_for_start(self, need_recorder: bool, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
         threading.Thread(target=self._watchdog, daemon=True).start()
         last_status = 0.0
@@ -247,52 +225,50 @@ class World:
             if now - last_status >= 0.5:
                 self.status("waiting")
                 last_status = now
-            sample = self.cmd_sub.try_recv() or stop.recv(self.cmd_sub)
+            sample = self.cmd_sub.try_recv() or self.stop.recv(self.cmd_sub)
             if sample is not None and self.take(sample) is not None:
                 self.drops.count("cmd_before_start")
 
     # -- the two clocks
-    def _start_state(self) -> tuple[State, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """X_0 and, for its odometry, no command applied yet: u, tau zero and nothing clipped."""
-        n = self.n
-        no = np.zeros(n, dtype=bool)
-        return initial_state(self.scn), np.zeros(n), np.zeros(n), no, no
+    def _set_tick(self, k: int) -> None:
+        self.tick, self.t_ns = k, tick_time_ns(k, self.dt)
 
-    def run_lockstep(self, stop: StopSignals) -> None:
-        st, u_app, tau_app, clip_u, clip_tau = self._start_state()
+    def run_lockstep(self) -> None:
         self._last_status = self._last_health = time.monotonic()
         self.status("running")
         for k in range(self.ticks):
-            self.tick, self.t_ns = k, round(k * self.dt * 1e9)
+            self._set_tick(k)
             self._apply_liveness()
-            waiting = set(self.live.robots)
-            self.publish_tick(st, u_app, tau_app, clip_u, clip_tau)
-            cmds: dict[int, protocol.Command] = {}
-            t_wait = time.monotonic()
-            while waiting:
-                sample = self.cmd_sub.try_recv() or stop.recv(self.cmd_sub)
-                msg = self.take(sample)
-                if msg is None:
-                    _, died = self._apply_liveness()
-                    waiting -= died
-                    if time.monotonic() - t_wait > WATCHDOG_S:
-                        self.drops.count("slow_tick", f"tick {k}: waiting for robots {sorted(waiting)}")
-                    continue
-                if msg.tick != k:
-                    self.drops.count("cmd_stale", f"robot {msg.id} tick {msg.tick} at tick {k}")
-                    continue
-                if msg.id in cmds:
-                    self.drops.count("cmd_duplicate", f"robot {msg.id} tick {k}")
-                    continue
-                if msg.id not in self.live.robots:
-                    self.drops.count("cmd_not_alive", f"robot {msg.id}")
-                    continue
+            self.publish_tick()
+            self._step(self._lockstep_commands(k))
+            self._tick_done()
+
+    def _lockstep_commands(self, k: int) -> dict[int, protocol.Command]:
+        """The barrier: block until every live robot's command of tick k is in (a death releases it)."""
+        waiting = set(self.live.robots)
+        cmds: dict[int, protocol.Command] = {}
+        t_wait = time.monotonic()
+        while waiting:
+            sample = self.cmd_sub.try_recv() or self.stop.recv(self.cmd_sub)
+            msg = self.take(sample)
+            if msg is None:
+                _, died = self._apply_liveness()
+                waiting -= died
+                if time.monotonic() - t_wait > WATCHDOG_S:
+                    self.drops.count("slow_tick", f"tick {k}: waiting for robots {sorted(waiting)}")
+                continue
+            if msg.tick != k:
+                self.drops.count("cmd_stale", f"robot {msg.id} tick {msg.tick} at tick {k}")
+            elif msg.id in cmds:
+                self.drops.count("cmd_duplicate", f"robot {msg.id} tick {k}")
+            elif msg.id not in self.live.robots:
+                self.drops.count("cmd_not_alive", f"robot {msg.id}")
+            else:
                 cmds[msg.id] = msg
                 waiting.discard(msg.id)
-            st, u_app, tau_app, clip_u, clip_tau = self._step(st, cmds)
-            self._tick_done(stop)
+        return cmds
 
-    def _tick_done(self, stop: StopSignals) -> None:
+    def _tick_done(self) -> None:
         """End of a tick in either mode: count it, publish status and health now and then, honour a stop."""
         self.counters["ticks"] += 1
         now = time.monotonic()
@@ -302,18 +278,17 @@ class World:
         if now - self._last_health >= HEALTH_EVERY_S:
             self.health()
             self._last_health = now
-        if stop.requested:
-            raise Stopped(stop.signum)
+        if self.stop.requested:
+            raise Stopped(self.stop.signum)
 
-    def run_realtime(self, stop: StopSignals) -> None:
-        st, u_app, tau_app, clip_u, clip_tau = self._start_state()
+    def run_realtime(self) -> None:
         period = self.dt / self.scn.runtime.time_scale  # wall seconds per step
         latest: dict[int, protocol.Command] = {}
         self.status("running")
-        self._warm_up(st, period, latest)
+        self._warm_up(period, latest)
         t0 = self._last_status = self._last_health = time.monotonic()
         for k in range(self.ticks):
-            self.tick, self.t_ns = k, round(k * self.dt * 1e9)
+            self._set_tick(k)
             delay = t0 + k * period - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
@@ -322,10 +297,10 @@ class World:
             _, died = self._apply_liveness()
             for i in died:
                 latest.pop(i, None)
-            self.publish_tick(st, u_app, tau_app, clip_u, clip_tau)
+            self.publish_tick()
             self._latest_commands(latest)
-            st, u_app, tau_app, clip_u, clip_tau = self._step(st, latest)
-            self._tick_done(stop)
+            self._step(latest)
+            self._tick_done()
 
     def _latest_commands(self, latest: dict[int, protocol.Command]) -> None:
         while (sample := self.cmd_sub.try_recv()) is not None:
@@ -338,31 +313,26 @@ class World:
                 continue
             latest[msg.id] = msg
 
-    def _warm_up(self, st: State, period: float, latest: dict[int, protocol.Command]) -> None:
+    def _warm_up(self, period: float, latest: dict[int, protocol.Command]) -> None:
         """Realtime: hold the clock at X_0 until every live robot commands with the neighbours it
-        should have heard (rule 1 of the graph at X_0), so that t = 0 means what it means in lockstep;
-        at most WARM_UP_S."""
-        p = self.scn.params
-        i, j, r = pairs_within(st.q, p.R)
-        keep = (r > p.eps1) & (r < p.R - p.eps2)
-        want: dict[int, set[int]] = {k: set() for k in range(self.n)}
-        for a, b in zip(i[keep].tolist(), j[keep].tolist()):
-            want[a].add(b)
-            want[b].add(a)
-        zeros = np.zeros(self.n)
-        no = np.zeros(self.n, dtype=bool)
+        should have heard (its neighbours in G(0), rule 1), so that t = 0 means what it means in
+        lockstep; at most WARM_UP_S."""
+        want = tick.initial_neighbours(self.scn, self.state)
+
+        def unheard() -> list[int]:
+            return sorted(k for k in self.live.robots if k not in latest or not want[k] <= set(latest[k].neighbours))
+
         deadline = time.monotonic() + WARM_UP_S
         while time.monotonic() < deadline:
             self._apply_liveness()
-            self.publish_tick(st, zeros, zeros, no, no)
+            self.publish_tick()  # X_0, nothing applied yet
             time.sleep(period)  # robots step on X_0 at their own rate meanwhile
             self._latest_commands(latest)
-            if all(k in latest and want[k] <= set(latest[k].neighbours) for k in self.live.robots):
+            if not unheard():
                 return
-        late = sorted(k for k in self.live.robots if k not in latest or not want[k] <= set(latest[k].neighbours))
-        self.drops.count("warm_up_timeout", f"robots {late} had not heard all their neighbours")
+        self.drops.count("warm_up_timeout", f"robots {unheard()} had not heard all their neighbours")
 
-    def _step(self, st: State, cmds: dict[int, protocol.Command]):
+    def _step(self, cmds: dict[int, protocol.Command]) -> None:
         """Graph of tick k from the commands, then limits and one RK4 step; absent robots get 0."""
         n = self.n
         u = np.zeros(n)
@@ -374,14 +344,14 @@ class World:
             u[i], tau[i] = c.u, c.tau
             src.extend([i] * len(c.neighbours))
             dst.extend(c.neighbours)
-        self.graph_pub.put(protocol.encode(protocol.Graph(run=self.run, tick=self.tick, t_ns=self.t_ns, src=src, dst=dst)))
-        c = apply_limits(u, tau, self.scn.limits.u_max, self.scn.limits.tau_max)
-        return rk4_step(st, c.u, c.tau, self.dt), c.u, c.tau, c.u_clipped, c.tau_clipped
+        self.graph_pub.put(protocol.encode(tick.graph_message(self.run, self.tick, self.t_ns, src, dst)))
+        self.state, self.applied = tick.step(self.state, u, tau, self.scn.limits, self.dt)
 
     def finish(self, state: str, reason: str = "") -> None:
-        """Announce the end until the robots have gone (bounded), so that a late joiner hears it too."""
+        """Announce the end until the robots have gone (bounded), so that a late joiner hears it too;
+        then close what the world declared that callbacks use (the scenario queryable last)."""
         if state == "done":
-            self.tick, self.t_ns = self.ticks, round(self.ticks * self.dt * 1e9)
+            self._set_tick(self.ticks)
         self._stop_watchdog.set()
         deadline = time.monotonic() + DONE_LINGER_S
         while True:
@@ -393,33 +363,35 @@ class World:
         self.health()
         self.waker.close()
         self.alive_sub.undeclare()
+        self.spec_q.undeclare()
 
-
-def main(conf: zenoh.Config, args: argparse.Namespace, stop: StopSignals) -> int:
-    log = setup_logging("world")
-    scn = load_scenario(args.scenario)
-    run = args.run
-    drops = Drops(log)
-    with open_session(conf) as session:
-        world = World(session, scn, run, drops, log)
-        log.info("run %s: %s, %d robots, %s, %d ticks of %g s", run, scn.name, world.n, scn.runtime.mode, world.ticks, world.dt)
+    def serve_run(self, need_recorder: bool, start_timeout_s: float) -> int:
+        """Wait for the flock, run the clock of the scenario's mode, announce the end: exit status."""
+        log = self.log
+        log.info("run %s: %s, %d robots, %s, %d ticks of %g s", self.run, self.scn.name, self.n, self.scn.runtime.mode, self.ticks, self.dt)
         try:
-            if not world.wait_for_start(stop, not args.no_recorder, args.start_timeout):
-                world.finish("aborted", "start timeout")
+            if not self.wait_for_start(need_recorder, start_timeout_s):
+                self.finish("aborted", "start timeout")
                 return 1
-            log.info("start: %d robots alive", len(world.live.robots))
+            log.info("start: %d robots alive", len(self.live.robots))
             t0 = time.perf_counter()
-            (world.run_realtime if world.realtime else world.run_lockstep)(stop)
+            (self.run_realtime if self.realtime else self.run_lockstep)()
             wall = time.perf_counter() - t0
-            log.info("done: %d ticks in %.2f s wall (%.0f ticks/s); drops %s", world.ticks, wall, world.ticks / wall, drops.counters)
-            world.finish("done")
+            log.info("done: %d ticks in %.2f s wall (%.0f ticks/s); drops %s", self.ticks, wall, self.ticks / wall, self.drops.counters)
+            self.finish("done")
             return 0
         except Stopped:
-            log.warning("stopped by signal at tick %d", world.tick)
-            world.finish("aborted", "stopped by signal")
-            return 130
+            log.warning("stopped by signal at tick %d", self.tick)
+            self.finish("aborted", "stopped by signal")
+            raise
+
+
+def main(conf: zenoh.Config, args: argparse.Namespace, node: Node) -> int:
+    scn = load_scenario(args.scenario)  # parsed once here; World serves it (spec.serve) to robots and recorder
+    with open_session(conf) as session:
+        world = World(session, scn, args.run, node)
+        return world.serve_run(not args.no_recorder, args.start_timeout)
 
 
 def run(args: argparse.Namespace) -> int:
-    stop = StopSignals()
-    return main(zenoh_config(args), args, stop)
+    return runner.run(args, "world", main)

@@ -12,7 +12,8 @@ Each tick k models ARCHITECTURE.md's information model exactly:
 The candidate pairs come from a Verlet list (cell-list search with cutoff R + skin, rebuilt
 only when the robots have moved far enough for a pair outside it to come within R), so a step
 costs O(N) and 10,000 robots are practical. With a ``Recorder`` every tick is written as the
-distributed runtime writes it (odom, beta, cmd, graph and status channels).
+distributed runtime writes it (odom, beta, cmd, graph and status channels). What the world
+process does the same way (agents, messages, limits and RK4, tick time) is ``world.tick``.
 """
 
 from __future__ import annotations
@@ -27,15 +28,15 @@ from tqdm import tqdm
 
 from zflock import keys, protocol
 from zflock.agent import control
-from zflock.agent.brain import agents_to_messages
 from zflock.config import LawParams, Scenario
 from zflock.errors import ScenarioError
-from zflock.world.goals import GoalTracker, Goals, Precondition, check_precondition
+from zflock.layouts import State, initial_state
 from zflock.recording import Recorder
-from zflock.layouts import initial_state
+from zflock.world import tick
+from zflock.world.goals import Goals, GoalTracker, Precondition, check_precondition
 from zflock.world.neighbours import pairs_between
-from zflock.layouts import State
-from zflock.world.physics import apply_limits, rk4_step
+from zflock.world.physics import Clipped
+from zflock.world.tick import TickRecord, tick_time_ns
 
 # Verlet skin [m]: a list built with cutoff R + SKIN stays exact until robots have moved SKIN/2
 # (about 50 ticks at 1 m/s and dt = 0.01); larger skins mean more candidate pairs per tick.
@@ -189,28 +190,6 @@ def _exact(r: np.ndarray, dx: np.ndarray, dy: np.ndarray, where: np.ndarray) -> 
     r[idx] = np.hypot(np.take(dx, idx), np.take(dy, idx))
 
 
-class _Obstacles:
-    def __init__(self, scn: Scenario) -> None:
-        self.centre = np.array([[o.x, o.y] for o in scn.obstacles], dtype=float).reshape(-1, 2)
-        self.radius = np.array([o.radius for o in scn.obstacles], dtype=float)
-        self.sensing_range = scn.params.sensing_range
-
-    def agents(self, state: State, q: np.ndarray, u_applied: np.ndarray) -> tuple[np.ndarray, np.ndarray, control.ProjectionAgents]:
-        """Sensed agents sorted by (robot, obstacle): owner (B,), obstacle ids (B,), agents."""
-        k = self.radius.size
-        if k == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64), control.empty_agents()
-        n = state.x.size
-        owner = np.repeat(np.arange(n, dtype=np.int64), k)
-        obs = np.tile(np.arange(k, dtype=np.int64), n)
-        beta = control.project_on_circle(
-            q[owner], state.theta[owner], state.v[owner], state.w[owner], u_applied[owner],
-            self.centre[obs], self.radius[obs],
-        )
-        sensed = beta.distance < self.sensing_range
-        return owner[sensed], obs[sensed], control.ProjectionAgents(*(f[sensed] for f in beta))
-
-
 class _TickWriter:
     """Writes one tick as the distributed runtime does: beta before odom, then cmd, then graph."""
 
@@ -231,38 +210,72 @@ class _TickWriter:
         )
         self.rec.write(self.status_key, msg)
 
-    def tick(self, k, t_ns, state, u_app, tau_app, clip_u, clip_tau, b_owner, b_obs, beta, cmd, src, dst) -> None:
-        n, run, rec = self.n, self.run, self.rec
-        b_bounds = np.searchsorted(b_owner, np.arange(n + 1)).tolist()
-        if b_owner.size:
-            msgs = agents_to_messages(beta, b_obs)
-            for i in np.unique(b_owner).tolist():
-                agents = msgs[b_bounds[i] : b_bounds[i + 1]]
-                rec.write(self.beta[i], protocol.ProjectionAgents(run=run, tick=k, t_ns=t_ns, id=i, agents=agents))
-        x, y, th, v, w = (a.tolist() for a in state)
-        ua, ta, cu, ct = u_app.tolist(), tau_app.tolist(), clip_u.tolist(), clip_tau.tolist()
-        for i in range(n):
-            rec.write(
-                self.odom[i],
-                protocol.Odometry(
-                    run=run, tick=k, t_ns=t_ns, id=i, x=x[i], y=y[i], theta=th[i], v=v[i], w=w[i],
-                    u=ua[i], tau=ta[i], u_clipped=cu[i], tau_clipped=ct[i], beta_count=b_bounds[i + 1] - b_bounds[i],
-                ),
-            )
-        src_l, dst_l, obs_l = src.tolist(), dst.tolist(), b_obs.tolist()
-        e_bounds = np.searchsorted(src, np.arange(n + 1)).tolist()
-        u, tau, ref = cmd.u.tolist(), cmd.tau.tolist(), cmd.theta_ref.tolist()
-        for i in range(n):
-            nbs = dst_l[e_bounds[i] : e_bounds[i + 1]]
-            rec.write(
-                self.cmd[i],
-                protocol.Command(
-                    run=run, tick=k, t_ns=t_ns, id=i, u=u[i], tau=tau[i], neighbours=nbs,
-                    neighbour_ticks=[k - 1] * len(nbs), obstacles=obs_l[b_bounds[i] : b_bounds[i + 1]],
-                    theta_ref=ref[i], seq=k,
-                ),
-            )
-        rec.write(self.graph, protocol.Graph(run=run, tick=k, t_ns=t_ns, src=src_l, dst=dst_l))
+    def tick(self, r: TickRecord) -> None:
+        rec = self.rec
+        betas, odoms = tick.robot_messages(self.run, r.k, r.t_ns, r.state, r.applied, r.sensed)
+        for i, msg in betas.items():
+            rec.write(self.beta[i], msg)
+        for key, msg in zip(self.odom, odoms):
+            rec.write(key, msg)
+        for key, msg in zip(self.cmd, tick.command_messages(self.run, r.k, r.t_ns, r.cmd, r.src, r.dst, r.sensed)):
+            rec.write(key, msg)
+        rec.write(self.graph, tick.graph_message(self.run, r.k, r.t_ns, r.src, r.dst))
+
+
+class _Flock:
+    """The N robots' controllers at once: their graphs and the laws' inputs that never change."""
+
+    def __init__(self, scn: Scenario) -> None:
+        self.p = scn.params
+        n = scn.robots
+        self.graphs = _Graphs(n, self.p, SKIN)
+        self.obstacles = tick.Obstacles(scn)
+        self.is_leader = np.zeros(n, dtype=bool)
+        if scn.leader is not None:
+            self.is_leader[scn.leader.id] = True
+        self.v_r = scn.leader.v_r if scn.leader is not None else 0.0
+
+    def decide(
+        self, state: State, prev: State | None, t_ns: int, applied: Clipped
+    ) -> tuple[tick.Sensed, control.Commands, np.ndarray, np.ndarray, bool]:
+        """Tick k's agents, commands, directed edges src -> dst and whether an edge of tick k-1 is gone."""
+        p = self.p
+        t = t_ns * 1e-9
+        q = state.q
+        sensed = self.obstacles.sense(state, applied.u, q)
+        src, dst, offset, removed = self.graphs.step(state, prev)
+        nb = prev if prev is not None else state  # unused at k = 0 (no edges)
+        cmd = control.commands(
+            theta=state.theta,
+            v=state.v,
+            w=state.w,
+            q=q,
+            owner=src,
+            q_nb=None,  # nb_offset carries q - q_nb
+            theta_nb=np.take(nb.theta, dst),
+            v_nb=np.take(nb.v, dst),
+            beta_owner=sensed.owner,
+            beta=sensed.agents,
+            theta_r=p.theta_r + p.theta_r_rate * t,
+            theta_r_rate=p.theta_r_rate,
+            is_leader=self.is_leader,
+            v_r=self.v_r,
+            p=p,
+            nb_offset=offset,
+        )
+        return sensed, cmd, src, dst, removed
+
+
+def _start(scn: Scenario, run: str) -> tuple[State, Precondition]:
+    """X_0 and the theorem's precondition (warnings on stderr); refuses a run of no tick."""
+    keys.check_run(run)
+    if scn.ticks < 1:
+        raise ScenarioError(f"{scn.name}: duration {scn.timing.duration} s is shorter than one tick of {scn.timing.dt} s")
+    state = initial_state(scn)
+    pre = check_precondition(scn, state)
+    for w in pre.warnings:
+        print(f"zflock sim: warning: {w}", file=sys.stderr)
+    return state, pre
 
 
 def simulate(
@@ -274,77 +287,37 @@ def simulate(
     keep_trajectory: bool = False,
 ) -> SimResult:
     """Run ``scn`` for ``scn.ticks`` ticks; goals, precondition, final state, optional trajectory."""
-    p = scn.params
     n, ticks, dt = scn.robots, scn.ticks, scn.timing.dt
-    keys.check_run(run)
-    if ticks < 1:
-        raise ScenarioError(f"{scn.name}: duration {scn.timing.duration} s is shorter than one tick of {dt} s")
-    state = initial_state(scn)
-    pre = check_precondition(scn, state)
-    for w in pre.warnings:
-        print(f"zflock sim: warning: {w}", file=sys.stderr)
+    state, pre = _start(scn, run)
     tracker = GoalTracker(scn, pre)
-    graphs = _Graphs(n, p, SKIN)
-    obstacles = _Obstacles(scn)
-    is_leader = np.zeros(n, dtype=bool)
-    if scn.leader is not None:
-        is_leader[scn.leader.id] = True
-    v_r = scn.leader.v_r if scn.leader is not None else 0.0
+    flock = _Flock(scn)
     writer = _TickWriter(recorder, run, n, ticks) if recorder is not None else None
     traj = np.empty((ticks, n, 5)) if keep_trajectory else None
-
-    u_app = np.zeros(n)  # applied over the last step (after limits); 0 before the first
-    tau_app = np.zeros(n)
-    clip_u = np.zeros(n, dtype=bool)
-    clip_tau = np.zeros(n, dtype=bool)
+    applied = tick.nothing_applied(n)  # over the last step (after limits)
     prev: State | None = None
     if writer:
         writer.status("running", 0, 0)
     t0 = time.perf_counter()
     for k in tqdm(range(ticks), disable=not progress, unit="tick", file=sys.stderr, dynamic_ncols=True):
-        t_ns = round(k * dt * 1e9)
-        t = t_ns * 1e-9
-        q = state.q
-        b_owner, b_obs, beta = obstacles.agents(state, q, u_app)
-        src, dst, offset, removed = graphs.step(state, prev)
-        nb = prev if prev is not None else state  # unused at k = 0 (no edges)
-        cmd = control.commands(
-            theta=state.theta,
-            v=state.v,
-            w=state.w,
-            q=q,
-            owner=src,
-            q_nb=None,  # nb_offset carries q - q_nb
-            theta_nb=np.take(nb.theta, dst),
-            v_nb=np.take(nb.v, dst),
-            beta_owner=b_owner,
-            beta=beta,
-            theta_r=p.theta_r + p.theta_r_rate * t,
-            theta_r_rate=p.theta_r_rate,
-            is_leader=is_leader,
-            v_r=v_r,
-            p=p,
-            nb_offset=offset,
-        )
+        t_ns = tick_time_ns(k, dt)
+        sensed, cmd, src, dst, removed = flock.decide(state, prev, t_ns, applied)
         tracker.update(
             k, t_ns, state, cmd.u, cmd.tau, src, dst,
-            beta_theta_ddot=beta.theta_ddot,
-            clipped_u=int(np.count_nonzero(clip_u)),
-            clipped_tau=int(np.count_nonzero(clip_tau)),
+            beta_theta_ddot=sensed.agents.theta_ddot,
+            clipped_u=int(np.count_nonzero(applied.u_clipped)),
+            clipped_tau=int(np.count_nonzero(applied.tau_clipped)),
             edges_removed=removed,
-            d_min=_pair_min(state.x, state.y, graphs.cand.close_pairs()),
+            d_min=_pair_min(state.x, state.y, flock.graphs.cand.close_pairs()),
         )
         if writer:
-            writer.tick(k, t_ns, state, u_app, tau_app, clip_u, clip_tau, b_owner, b_obs, beta, cmd, src, dst)
+            writer.tick(TickRecord(k, t_ns, state, applied, sensed, cmd, src, dst))
         if traj is not None:
             traj[k] = np.stack(state, axis=1)
-        c = apply_limits(cmd.u, cmd.tau, scn.limits.u_max, scn.limits.tau_max)
         prev = state
-        state = rk4_step(state, c.u, c.tau, dt)
-        u_app, tau_app, clip_u, clip_tau = c
+        state, applied = tick.step(state, cmd.u, cmd.tau, scn.limits, dt)
     wall = time.perf_counter() - t0
     if writer:
-        writer.status("done", ticks, round(ticks * dt * 1e9))
+        writer.status("done", ticks, tick_time_ns(ticks, dt))
     return SimResult(
         goals=tracker.result(),
         precondition=pre,
@@ -352,5 +325,5 @@ def simulate(
         trajectory=traj,
         wall_s=wall,
         steps_per_s=ticks / wall if wall > 0 else math.inf,
-        rebuilds=graphs.cand.rebuilds,
+        rebuilds=flock.graphs.cand.rebuilds,
     )

@@ -26,7 +26,7 @@ class State(NamedTuple):
         """Positions (N, 2)."""
         return np.stack([self.x, self.y], axis=1)
 
-    def copy(self) -> "State":
+    def copy(self) -> State:
         return State(*(a.copy() for a in self))
 
 

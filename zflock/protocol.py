@@ -147,8 +147,9 @@ class Health(Message, tag="health"):
 
 
 class Start(Struct, kw_only=True):
-    """One robot's kinematic state (x, y, theta, v, w), e.g. where it is when it (re)joins."""
+    """Robot ``id``'s kinematic state (x, y, theta, v, w), e.g. where it is when it (re)joins."""
 
+    id: RobotId
     x: float
     y: float
     theta: float
@@ -160,13 +161,13 @@ class RunSpec(Message, tag="spec"):
     """World -> whoever asks on ``world/scenario``: the run's full scenario as TOML (``config.to_toml``).
 
     Asked with ``?id=I`` it also carries ``start``: robot I's true state now (X_0 before the run
-    starts), so a robot subscribes where it is before it says it is alive.
+    starts), so a robot subscribes where it is before it says it is alive. (A list of at most one,
+    not an optional field: Foxglove's JSON Schema reader wants a "type" on every field.)
     """
 
     scenario: str
     mode: str = "lockstep"
-    id: RobotId | None = None
-    start: Start | None = None
+    start: list[Start] = []
 
 
 AnyMessage = Union[Odometry, RobotState, ProjectionAgents, Command, RxLog, Graph, WorldStatus, Health, RunSpec]
@@ -244,8 +245,9 @@ def _check_beta(msg: ProjectionAgents) -> None:
 
 
 def _check_spec(msg: RunSpec) -> None:
-    if msg.start is not None and not all(math.isfinite(getattr(msg.start, f)) for f in Start.__struct_fields__):
-        raise ProtocolError("spec: non-finite start", "non_finite")
+    for s in msg.start:
+        if not all(math.isfinite(getattr(s, f)) for f in _START_FLOATS):
+            raise ProtocolError("spec: non-finite start", "non_finite")
 
 
 _CHECKS = {Command: _check_cmd, Graph: _check_graph, RxLog: _check_rx, ProjectionAgents: _check_beta, RunSpec: _check_spec}
@@ -298,6 +300,7 @@ def _tag(payload: bytes | bytearray | memoryview) -> object:
 
 
 _AGENT_FLOATS = tuple(f for f in ProjectionAgent.__struct_fields__ if f != "obstacle")
+_START_FLOATS = ("x", "y", "theta", "v", "w")
 
 
 def json_schema(msg_type: type[Message]) -> dict:

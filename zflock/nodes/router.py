@@ -11,25 +11,24 @@ import threading
 
 import zenoh
 
-from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session, zenoh_config
-from zflock.nodes.runner import StopSignals, setup_logging
+from zflock.nodes import runner
+from zflock.nodes.runner import Node
+from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p, mode="router", listen=[DEFAULT_ROUTER], modes=("router",))
 
 
-def main(conf: zenoh.Config, stop: StopSignals) -> None:
-    log = setup_logging("router")
+def main(conf: zenoh.Config, args: argparse.Namespace, node: Node) -> int:
     with open_session(conf) as session:
-        log.info("router %s listening on %s", session.zid(), conf.get_json("listen/endpoints"))
+        node.log.info("router %s listening on %s", session.zid(), conf.get_json("listen/endpoints"))
         idle = threading.Event()
-        while not stop.requested:
+        while not node.stop.requested:
             idle.wait(0.2)  # nothing to do but route: wake only to notice a stop
-    log.info("router stopped")
+    node.log.info("router stopped")
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
-    stop = StopSignals()
-    main(zenoh_config(args), stop)
-    return 0
+    return runner.run(args, "router", main)

@@ -24,6 +24,7 @@ import zenoh
 from zflock import keys
 from zflock.zenoh_cli import zenoh_config
 
+
 def tick_congestion(mode: str) -> zenoh.CongestionControl:
     """Congestion control of the run's data (odom, beta, state, cmd, rx, graph, status) in a run of ``mode``.
 
@@ -66,11 +67,11 @@ class StopSignals:
     nothing else, never a half-done write.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, signals: tuple[int, ...] = (signal.SIGTERM, signal.SIGINT)) -> None:
         self.requested = False
         self.signum: int | None = None
         self._blocking = False
-        for s in (signal.SIGTERM, signal.SIGINT):
+        for s in signals:  # () in tests that run a node's parts inside the test process
             signal.signal(s, self._handle)
 
     def _handle(self, signum: int, _frame: object) -> None:

@@ -18,16 +18,26 @@ import zenoh
 from zflock import config, keys, protocol
 from zflock.config import Scenario
 from zflock.errors import LaunchError, ProtocolError, ScenarioError
-from zflock.nodes.runner import Drops, StopSignals, Stopped
+from zflock.layouts import State
+from zflock.nodes.runner import Drops, Stopped, StopSignals
 
 ASK_EVERY_S = 0.2  # a node waiting for the world asks this often
 REPLY_TIMEOUT_S = 2.0  # one get's wait for the world's answer
 
 
-def serve(
-    session: zenoh.Session, run: str, scn: Scenario, state_of: Callable[[int], protocol.Start], drops: Drops
-) -> zenoh.Queryable:
-    """Answer ``get keys.scenario(run)[?id=I]`` with the run's RunSpec; bad parameters are counted drops."""
+def start_of(state: State, i: int) -> protocol.Start:
+    """Robot ``i``'s row of the flock's ``state``, as the wire carries it."""
+    return protocol.Start(
+        id=i, x=float(state.x[i]), y=float(state.y[i]), theta=float(state.theta[i]), v=float(state.v[i]), w=float(state.w[i])
+    )
+
+
+def serve(session: zenoh.Session, run: str, scn: Scenario, current_state: Callable[[], State], drops: Drops) -> zenoh.Queryable:
+    """Answer ``get keys.scenario(run)[?id=I]`` with the run's RunSpec; bad parameters are counted drops.
+
+    ``current_state()`` is the flock's true state now; it is called on a Zenoh thread, so it must
+    return a State that the world no longer changes (the world replaces its state, never edits it).
+    """
     text = config.to_toml(scn)  # once: every answer carries the same scenario
     key = keys.scenario(run)
     n, mode = scn.robots, scn.runtime.mode
@@ -41,9 +51,7 @@ def serve(
                 query.reply_err(f"no robot {asked!r} in this run (0..{n - 1})".encode())
                 return
             rid = int(asked)
-        spec = protocol.RunSpec(
-            run=run, tick=0, t_ns=0, scenario=text, mode=mode, id=rid, start=None if rid is None else state_of(rid)
-        )
+        spec = protocol.RunSpec(run=run, tick=0, t_ns=0, scenario=text, mode=mode, start=[] if rid is None else [start_of(current_state(), rid)])
         query.reply(key, protocol.encode(spec))
 
     return session.declare_queryable(key, drops.guard(on_query, "spec_query"))
@@ -72,10 +80,10 @@ def fetch(
             except (ProtocolError, ScenarioError) as exc:
                 drops.count("spec_invalid", str(exc))
                 continue
-            if robot is not None and (spec.id != robot or spec.start is None):
-                drops.count("spec_wrong_robot", f"asked for robot {robot}, got {spec.id}")
+            if robot is not None and [s.id for s in spec.start] != [robot]:
+                drops.count("spec_wrong_robot", f"asked for robot {robot}, got {[s.id for s in spec.start]}")
                 continue
-            return scn, spec.start
+            return scn, spec.start[0] if spec.start else None
         if stop.requested:
             raise Stopped(stop.signum)
         if time.monotonic() > deadline:

@@ -1,6 +1,6 @@
 """The paper's figures of a run as PNG, an animation of the flock as GIF, and two runs overlaid.
 
-Everything comes from an ``analyze.Analysis`` (so from the recording alone). matplotlib is imported
+Everything comes from an ``analysis.Analysis`` (so from the recording alone). matplotlib is imported
 here, lazily, with the Agg backend: ``zflock analyze`` without ``--plots`` never loads it.
 Headings are wrapped to (-pi, pi] for display only.
 """
@@ -12,9 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from zflock.agent import control
+from zflock.agent import bounds
 from zflock.errors import RecordingError
-from zflock.tools.analyze import Analysis, Replay
+from zflock.tools.analysis.replay import Replay
+from zflock.tools.analysis.report import Analysis
 from zflock.world.neighbours import min_distance
 
 MAX_POINTS = 3000  # samples per time series
@@ -67,7 +68,7 @@ def min_distance_series(a: Analysis, idx: np.ndarray) -> np.ndarray:
 
 
 def lyapunov_series(rp: Replay, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """V1 (control.lyapunov_v1 over the graph's directed edges, same-time distances) and the undirected edge count at ``idx``."""
+    """V1 (bounds.lyapunov_v1 over the graph's directed edges, same-time distances) and the undirected edge count at ``idx``."""
     v1 = np.empty(idx.size)
     edges = np.empty(idx.size, dtype=np.int64)
     for n, k in enumerate(idx):
@@ -76,7 +77,7 @@ def lyapunov_series(rp: Replay, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray
         keep = here[src] & here[dst]
         src, dst = src[keep], dst[keep]
         r = np.hypot(rp.x[k, src] - rp.x[k, dst], rp.y[k, src] - rp.y[k, dst])
-        v1[n] = control.lyapunov_v1(r, rp.v[k, here], rp.scn.params)
+        v1[n] = bounds.lyapunov_v1(r, rp.v[k, here], rp.scn.params)
         edges[n] = np.unique(np.minimum(src, dst) * rp.n + np.maximum(src, dst)).size
     return v1, edges
 
@@ -132,7 +133,10 @@ def trajectories(plt, rp: Replay, idx: np.ndarray, path: Path) -> Path:
     ax.plot(rp.x[k0], rp.y[k0], "o", ms=3, color="grey", label="start")
     ax.add_collection(LineCollection(_segments(rp, k1), colors="0.4", linewidths=0.8, label="final edges"))
     here = rp.present[k1]
-    ax.quiver(rp.x[k1, here], rp.y[k1, here], np.cos(rp.theta[k1, here]), np.sin(rp.theta[k1, here]), color="#1f77b4", scale=25, width=0.004, label="final headings")
+    ax.quiver(
+        rp.x[k1, here], rp.y[k1, here], np.cos(rp.theta[k1, here]), np.sin(rp.theta[k1, here]),
+        color="#1f77b4", scale=25, width=0.004, label="final headings",
+    )
     lead = _leader(rp)
     if lead >= 0 and here[lead]:
         ax.plot(rp.x[k1, lead], rp.y[k1, lead], "*", ms=12, color="#d62728", label="leader")
@@ -221,12 +225,18 @@ def write_plots(a: Analysis, outdir: Path, *, progress: bool = False) -> list[Pa
     idx = _samples(rp.ticks.size, MAX_POINTS)
     t = seconds(rp)
     out = [
-        _per_robot(plt, rp, idx, control.wrap_angle(rp.theta), r"$\theta_i$ [rad] (wrapped)", "orientation", outdir / "orientation.png", control.wrap_angle(theta_ref(rp))),
+        _per_robot(
+            plt, rp, idx, bounds.wrap_angle(rp.theta), r"$\theta_i$ [rad] (wrapped)", "orientation", outdir / "orientation.png",
+            bounds.wrap_angle(theta_ref(rp)),
+        ),
         _per_robot(plt, rp, idx, rp.v, r"$v_i$ [m/s]", "linear speed", outdir / "linear_speed.png"),
         _per_robot(plt, rp, idx, rp.w, r"$\omega_i$ [rad/s]", "angular speed", outdir / "angular_speed.png"),
         _per_robot(plt, rp, idx, rp.u, r"$u_i$", "speed control u (computed)", outdir / "u.png"),
         _per_robot(plt, rp, idx, rp.tau, r"$\tau_i$", "steering control tau (computed)", outdir / "tau.png"),
-        _series_figure(plt, outdir / "min_distance.png", "minimum distance among robots", "d_min [m]", [(t[idx], min_distance_series(a, idx), "d_min", "-")], (p.r0, f"r0 = {p.r0:g}")),
+        _series_figure(
+            plt, outdir / "min_distance.png", "minimum distance among robots", "d_min [m]",
+            [(t[idx], min_distance_series(a, idx), "d_min", "-")], (p.r0, f"r0 = {p.r0:g}"),
+        ),
         trajectories(plt, rp, idx, outdir / "trajectories.png"),
     ]
     lidx = _samples(rp.ticks.size, LYAPUNOV_POINTS)
@@ -249,7 +259,7 @@ def write_plots(a: Analysis, outdir: Path, *, progress: bool = False) -> list[Pa
 
 
 def _heading_error(rp: Replay) -> np.ndarray:
-    err = np.abs(control.wrap_angle(rp.theta - theta_ref(rp)[:, None]))
+    err = np.abs(bounds.wrap_angle(rp.theta - theta_ref(rp)[:, None]))
     return np.nanmax(np.where(rp.present, err, np.nan), axis=1)
 
 

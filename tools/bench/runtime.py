@@ -1,4 +1,4 @@
-"""``python -m zflock.tools.bench_runtime``: the distributed runtime's speed and memory, one table.
+"""``python -m zflock.tools.bench.runtime``: the distributed runtime's speed and memory, one table.
 
 1. Floor: raw Zenoh ping-pong (100 B) between two client sessions through the run's router
    (after the run, on the same router).
@@ -25,12 +25,12 @@ from pathlib import Path
 
 import msgspec
 import numpy as np
-from zflock.tools.analyze import seq_gaps
-from zflock.tools.launcher import Launch, client_config, start_router
 
 from zflock import keys, protocol
 from zflock.config import Scenario, Timing, load_scenario, to_toml
 from zflock.recording import open_recording
+from zflock.tools.analysis import seq_gaps
+from zflock.tools.launcher import Launch, client_config, start_router
 from zflock.zenoh_cli import open_session
 
 CLK = os.sysconf("SC_CLK_TCK")
@@ -156,7 +156,7 @@ def _from_recording(mcap: Path) -> dict:
     health: dict[str, dict[str, int]] = {}
     cmd_ids: list[int] = []
     cmd_seqs: list[int] = []
-    for topic, payload, _lt, _pt in rec.messages([keys.channel(keys.rx(rec.info.run, 0)), keys.channel(keys.cmd(rec.info.run, 0)),
+    for _topic, payload, _lt, _pt in rec.messages([keys.channel(keys.rx(rec.info.run, 0)), keys.channel(keys.cmd(rec.info.run, 0)),
                                                    keys.channel(keys.health(rec.info.run, "x"))]):
         m = dec.decode(payload)
         if isinstance(m, protocol.RxLog):
@@ -177,7 +177,7 @@ def _from_recording(mcap: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m zflock.tools.bench_runtime", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m zflock.tools.bench.runtime", description=__doc__.split("\n")[0])
     ap.add_argument("--lockstep-duration", type=float, default=100.0, help="simulated s of the lockstep run (default 100: 10,000 ticks)")
     ap.add_argument("--lever-duration", type=float, default=20.0, help="simulated s of each lever run (default 20)")
     ap.add_argument("--realtime-robots", type=int, default=50)

@@ -1,4 +1,4 @@
-"""Benchmark of the recording and of ``zflock analyze``: ``python -m zflock.tools.bench_analyze``.
+"""Benchmark of the recording and of ``zflock analyze``: ``python -m zflock.tools.bench.analyze``.
 
 Prints one table: analysing an N-robot run (default 15 robots, 150 s at dt = 0.01; target <= 2 s
 wall), recorder throughput through ``Recorder.write`` (target >= 50,000 messages/s) and bytes per
@@ -17,9 +17,8 @@ import msgspec
 
 from zflock import keys, protocol, recording
 from zflock.config import Timing, load_scenario
-from zflock.tools import analyze
+from zflock.tools.analysis import analyze
 from zflock.world.sim import simulate
-
 
 RUN = "bench"
 
@@ -34,13 +33,17 @@ def _messages(run: str, n: int, ticks: int) -> list[tuple[str, protocol.Message]
             out.append((keys.odom(run, i), protocol.Odometry(run=run, tick=k, t_ns=t_ns, id=i, x=0.1 * i, y=0.01 * k, theta=1.57, v=0.5, w=0.01)))
         for i in range(n):
             others = nbs[:i] + nbs[i + 1 :]
-            out.append((keys.cmd(run, i), protocol.Command(run=run, tick=k, t_ns=t_ns, id=i, u=0.1, tau=-0.2, neighbours=others, neighbour_ticks=[max(k - 1, 0)] * (n - 1), seq=k)))
-        out.append((keys.graph(run), protocol.Graph(run=run, tick=k, t_ns=t_ns, src=[i for i in nbs for _ in range(n - 1)], dst=[j for i in nbs for j in nbs if j != i])))
+            cmd = protocol.Command(
+                run=run, tick=k, t_ns=t_ns, id=i, u=0.1, tau=-0.2, neighbours=others, neighbour_ticks=[max(k - 1, 0)] * (n - 1), seq=k
+            )
+            out.append((keys.cmd(run, i), cmd))
+        src, dst = [i for i in nbs for _ in range(n - 1)], [j for i in nbs for j in nbs if j != i]
+        out.append((keys.graph(run), protocol.Graph(run=run, tick=k, t_ns=t_ns, src=src, dst=dst)))
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m zflock.tools.bench_analyze", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m zflock.tools.bench.analyze", description=__doc__.splitlines()[0])
     p.add_argument("--robots", type=int, default=15)
     p.add_argument("--duration", type=float, default=150.0, help="simulated seconds at dt = 0.01")
     p.add_argument("--repeat", type=int, default=3, help="analyse this many times, report the best")
@@ -61,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         walls, cpus = [], []
         for _ in range(args.repeat):
             w0, c0 = time.perf_counter(), time.process_time()
-            a = analyze.analyze(path)
+            a = analyze(path)
             walls.append(time.perf_counter() - w0)
             cpus.append(time.process_time() - c0)
         same = a.goals == res.goals

@@ -1,5 +1,5 @@
 """Benchmark of ``zflock sim``: steps/s for 100, 1,000 and 10,000 random robots (no recording) and
-for the paper's 15 robots with and without recording. Run: ``python -m zflock.tools.bench_sim``.
+for the paper's 15 robots with and without recording. Run: ``python -m zflock.tools.bench.sim``.
 
 Only the tick loop is timed (``SimResult.wall_s``), not the layout or the precondition check.
 Large random flocks violate the theorem's precondition; that is expected here and only noted.
