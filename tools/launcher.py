@@ -210,7 +210,7 @@ def client_config(endpoint: str) -> zenoh.Config:
 def progress_loop(session: zenoh.Session, scn: Scenario, run: str, launch: Launch, world: Child, stop: StopSignals, show: bool) -> protocol.WorldStatus | None:
     """Follow the world's status until it exits; a node that dies early ends the run."""
     sub = session.declare_subscriber(keys.status(run), zenoh.handlers.FifoChannel(4096))
-    dec = protocol.decoder()
+    intake = protocol.Intake(run, scn.robots)
     essential = [c for c in launch.children if c.name in ("router", "recorder")]
     last: protocol.WorldStatus | None = None
     bar = tqdm(total=scn.timing.duration, unit="sim s", disable=not show, file=sys.stderr, dynamic_ncols=True,
@@ -221,14 +221,13 @@ def progress_loop(session: zenoh.Session, scn: Scenario, run: str, launch: Launc
         nonlocal last
         while (s := sub.try_recv()) is not None:
             try:
-                msg = protocol.decode(dec, s.payload.to_bytes(), run=run)
+                msg = intake.take(str(s.key_expr), s.payload.to_bytes())
             except ProtocolError:
-                continue
-            if isinstance(msg, protocol.WorldStatus):
-                last = msg
-                bar.n = min(msg.t_ns * 1e-9, scn.timing.duration)
-                bar.set_postfix_str(f"{msg.state}, {len(msg.alive)}/{scn.robots} robots alive", refresh=False)
-                bar.refresh()
+                continue  # not the world's (the status key carries nothing else)
+            last = msg
+            bar.n = min(msg.t_ns * 1e-9, scn.timing.duration)
+            bar.set_postfix_str(f"{msg.state}, {len(msg.alive)}/{scn.robots} robots alive", refresh=False)
+            bar.refresh()
 
     try:
         while world.alive():

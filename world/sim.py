@@ -1,13 +1,7 @@
 """The whole flock in one process, vectorised over robots: what N ``Brain``s and the world do in lockstep.
 
-Each tick k models ARCHITECTURE.md's information model exactly:
-
-1. the true state X_k; each robot's projection agents from X_k and the u applied over the last
-   step (0 at k = 0), only those with ``distance < sensing_range``;
-2. each robot's command from its own X_k, its agents, and its neighbours' X_{k-1} (none at
-   k = 0): directed edges sorted by (owner, neighbour id), the hysteresis rule with a per-robot
-   ``started`` flag, then ``control.commands`` on the kept edges;
-3. ``physics.apply_limits`` and ``physics.rk4_step`` to X_{k+1}.
+Each tick k models ARCHITECTURE.md's information model exactly, with directed edge arrays
+sorted by (owner, neighbour id) and a per-robot ``started`` flag standing in for N ``Brain``s.
 
 The candidate pairs come from a Verlet list (cell-list search with cutoff R + skin, rebuilt
 only when the robots have moved far enough for a pair outside it to come within R), so a step
