@@ -103,7 +103,6 @@ class GoalTracker:
         self.scn = scn
         self.p = scn.params
         self.pre = precondition
-        self.n: int | None = None
         self.ticks = 0
         self.last_t_s = 0.0
         self.dt = scn.timing.dt
@@ -150,7 +149,6 @@ class GoalTracker:
         ``d_min`` may pass this tick's exact minimum pairwise distance if the caller has it.
         """
         n = state.x.shape[0]
-        self.n = n
         t_s = t_ns * 1e-9
         self.ticks += 1
         self.last_t_s = t_s
@@ -213,7 +211,9 @@ class GoalTracker:
 
     def result(self) -> Goals:
         p = self.p
-        n = self.n or 0
+        # The run's robot count, not the last tick's: a truncated recording's last tick may hold
+        # a few robots' odometry only, and the bound is the whole flock's.
+        n = self.scn.robots
         return Goals(
             t_heading_s=None if not self.heading_ok_now else _round_t(self.heading_bad_until),
             t_speed_s=None if not self.speed_ok_now else _round_t(self.speed_bad_until),
