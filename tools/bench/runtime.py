@@ -8,6 +8,9 @@
 3. Realtime, 50 robot processes (the random layout) at control_hz = 50: control deadlines met.
 4. Memory per robot process (RSS and PSS from /proc/<pid>/smaps_rollup, sampled mid-run), and
    state messages received per robot per tick against its neighbour count (from the recording).
+5. ``skeleton``: the same lockstep run through a law-free skeleton of the same shape
+   (``bench.skeleton``), every figure as zflock / skeleton; ``capacity``: the largest flock
+   meeting >= 99 % of control deadlines at 50 and 20 Hz, zflock and skeleton (``bench.capacity``).
 
 Everything runs through the same node programs and launcher process management as ``zflock run``.
 """
@@ -30,6 +33,7 @@ from zflock import keys, protocol
 from zflock.config import Scenario, Timing, load_scenario, to_toml
 from zflock.recording import open_recording
 from zflock.tools.analysis import seq_gaps
+from zflock.tools.bench import capacity
 from zflock.tools.launcher import Launch, client_config, start_router
 from zflock.zenoh_cli import open_session
 
@@ -182,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lever-duration", type=float, default=20.0, help="simulated s of each lever run (default 20)")
     ap.add_argument("--realtime-robots", type=int, default=50)
     ap.add_argument("--realtime-duration", type=float, default=20.0)
+    ap.add_argument("--capacity-duration", type=float, default=10.0, help="simulated s of each capacity run (default 10)")
     ap.add_argument("--parts", type=_parts, default=PARTS, metavar="P,P",
                     help=f"comma-separated parts to run, of {','.join(PARTS)} (default all)")
     args = ap.parse_args(argv)
@@ -191,12 +196,18 @@ def main(argv: list[str] | None = None) -> int:
 
     free = load_scenario("paper-free")
     free = msgspec.structs.replace(free, timing=Timing(dt=free.timing.dt, duration=args.lockstep_duration))
+    zflock_lockstep = None
     if "lockstep" in args.parts:
-        rows += _lockstep(free, base)
+        lockstep_rows, zflock_lockstep = _lockstep(free, base)
+        rows += lockstep_rows
+    if "skeleton" in args.parts:
+        rows += capacity.skeleton_rows(free, base, zflock_lockstep)
     if "levers" in args.parts:
         rows += _levers(free, base, args.lever_duration)
     if "realtime" in args.parts:
         rows += _realtime(base, args.realtime_robots, args.realtime_duration)
+    if "capacity" in args.parts:
+        rows += capacity.capacity_rows(base, (50.0, 20.0), args.capacity_duration)
 
     w = [max(len(r[i]) for r in rows) for i in range(3)]
     print(f"zflock runtime benchmark ({os.cpu_count()} cores, load before start {load0:.2f}); runs in {base}")
@@ -205,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-PARTS = ("lockstep", "levers", "realtime")
+PARTS = ("lockstep", "skeleton", "levers", "realtime", "capacity")
 
 
 def _parts(text: str) -> tuple[str, ...]:
@@ -216,7 +227,7 @@ def _parts(text: str) -> tuple[str, ...]:
     return parts
 
 
-def _lockstep(free: Scenario, base: Path) -> list[tuple[str, str, str]]:
+def _lockstep(free: Scenario, base: Path) -> tuple[list[tuple[str, str, str]], dict]:
     rows: list[tuple[str, str, str]] = []
     print(f"lockstep: paper-free, {free.robots} robots, {free.ticks} ticks ...", file=sys.stderr)
     ls = distributed(free, base / "lockstep")
@@ -239,7 +250,7 @@ def _lockstep(free: Scenario, base: Path) -> list[tuple[str, str, str]]:
         rss = np.array([m[0] for m in ls["mem"]]) / 1024
         pss = np.array([m[1] for m in ls["mem"]]) / 1024
         rows.append(("memory per robot process", f"RSS {rss.mean():.1f} MB (max {rss.max():.1f})", f"PSS {pss.mean():.1f} MB (max {pss.max():.1f})"))
-    return rows
+    return rows, ls
 
 
 def _cpu_by_kind(cpu: dict[str, float], robots: int) -> dict[str, float]:
