@@ -1,15 +1,17 @@
 """What a robot holds of its neighbours' states between receiving them and deciding: one inbox per timing mode.
 
-Both take validated ``RobotState`` messages (``protocol.Intake`` has checked them) and hand the
-brain one state per neighbour; they differ in which states a decision may use (ARCHITECTURE.md,
+Both take validated ``RobotState`` messages (``protocol.Intake`` has checked them), pass them
+through the robot's ``Screen`` and hand the brain one state per neighbour; they differ in which states a decision may use (ARCHITECTURE.md,
 "Information model"):
 
 - ``LockstepInbox``: the command of tick k uses exactly the neighbours' tick k-1 states.
 - ``RealtimeInbox``: the newest state per sender, as long as it is younger than ``stale_after``.
 
-``Radio`` is the fault injection of a lossy link in front of them (``--drop-states P``), and
-``RxLog`` what the robot reports of every state it took in. No I/O, no clock: the node passes
-the times in.
+``Screen``: a state the robot could not physically believe (outside the arena, too fast, a jump
+from the sender's previous state, a second sender for one id) is a counted drop, per reason and
+per sender (``zflock.nodes.plausibility``). ``Radio`` is the fault
+injection of a lossy link (``--drop-states P``), and ``RxLog`` what the robot reports of every
+state it took in. No I/O, no clock: the node passes the times in.
 """
 
 from __future__ import annotations
@@ -17,7 +19,36 @@ from __future__ import annotations
 import random
 
 from zflock import protocol
+from zflock.config import Scenario
+from zflock.errors import ProtocolError
+from zflock.nodes.plausibility import Plausible, Tracks
 from zflock.nodes.runner import Drops
+
+
+class Screen:
+    """What a robot may believe of the states and odometry it receives (plausible, consistent)."""
+
+    def __init__(self, scn: Scenario, drops: Drops) -> None:
+        self.drops = drops
+        self.plausible = Plausible(scn)
+        ar = scn.arena
+        self.states = Tracks(ar.v_max, ar.w_max)
+        self.odoms = Tracks(ar.v_max, ar.w_max)
+
+    def state(self, msg: protocol.RobotState) -> bool:
+        return self._check(msg, self.states, "state")
+
+    def odom(self, msg: protocol.Odometry) -> bool:
+        return self._check(msg, self.odoms, "odom")
+
+    def _check(self, msg: protocol.RobotState | protocol.Odometry, tracks: Tracks, kind: str) -> bool:
+        try:
+            self.plausible.kinematics(msg)
+            tracks.check(msg)
+        except ProtocolError as exc:
+            self.drops.count(f"{kind}_{exc.reason}", str(exc), sender=msg.id)
+            return False
+        return True
 
 
 class Radio:
@@ -54,16 +85,27 @@ class LockstepInbox:
     """States by tick, then sender. ``None`` marks a state that arrived and the radio lost: the
     robot waiting for that sender's state knows not to wait for it any longer."""
 
-    def __init__(self, drops: Drops) -> None:
+    def __init__(self, drops: Drops, screen: Screen) -> None:
         self.drops = drops
+        self.screen = screen
         self.tick = 0  # the robot's current odometry tick
         self.by_tick: dict[int, dict[int, protocol.RobotState | None]] = {}
 
-    def add(self, msg: protocol.RobotState, delivered: bool) -> None:
+    def add(self, msg: protocol.RobotState, delivered: bool) -> bool:
+        """Hold ``msg`` (or, not ``delivered``, the fact of its loss); False if it was refused (counted)."""
         if abs(msg.tick - self.tick) > 1:  # in lockstep only ticks k-1 and k can be on the wire
-            self.drops.count("state_off_tick", f"robot {msg.id} tick {msg.tick} at tick {self.tick}")
-            return
-        self.by_tick.setdefault(msg.tick, {})[msg.id] = msg if delivered else None
+            self.drops.count("state_off_tick", f"robot {msg.id} tick {msg.tick} at tick {self.tick}", sender=msg.id)
+            return False
+        if delivered and not self.screen.state(msg):
+            return False
+        held = self.by_tick.setdefault(msg.tick, {})
+        if msg.id in held:  # one robot has one state per tick: a different one is a second sender
+            old = held[msg.id]
+            if old is not None and _kinematics(old) != _kinematics(msg):
+                self.drops.count("state_two_senders", f"robot {msg.id} tick {msg.tick}: two different states", sender=msg.id)
+            return False  # the first one stays: the brain's input must not depend on who came last
+        held[msg.id] = msg if delivered else None
+        return True
 
     def heard(self, tick: int, senders: set[int]) -> bool:
         """Has a state (or its loss) of ``tick`` come in from every one of ``senders``?"""
@@ -81,22 +123,31 @@ class LockstepInbox:
         return [s for s in held.values() if s is not None]
 
 
+def _kinematics(s: protocol.RobotState) -> tuple[float, ...]:
+    return (s.x, s.y, s.theta, s.v, s.w)
+
+
 class RealtimeInbox:
     """The newest state per sender; a state older than ``stale_ns`` of simulated time is forgotten."""
 
-    def __init__(self, drops: Drops, stale_ns: int) -> None:
+    def __init__(self, drops: Drops, screen: Screen, stale_ns: int) -> None:
         self.drops = drops
+        self.screen = screen
         self.stale_ns = stale_ns
         self.t_ns = 0  # the robot's current odometry time
         self.latest: dict[int, protocol.RobotState] = {}
 
-    def add(self, msg: protocol.RobotState, delivered: bool) -> None:
+    def add(self, msg: protocol.RobotState, delivered: bool) -> bool:
+        """Take ``msg`` if it is the newest of its sender; False if it was refused (counted)."""
         if msg.t_ns - self.t_ns > self.stale_ns:
-            self.drops.count("state_future", f"robot {msg.id} at t_ns {msg.t_ns}, we are at {self.t_ns}")
-            return
+            self.drops.count("state_future", f"robot {msg.id} at t_ns {msg.t_ns}, we are at {self.t_ns}", sender=msg.id)
+            return False
+        if delivered and not self.screen.state(msg):
+            return False
         old = self.latest.get(msg.id)
         if delivered and (old is None or msg.tick >= old.tick):
             self.latest[msg.id] = msg
+        return True
 
     def take(self, t_ns: int) -> list[protocol.RobotState]:
         """The states young enough at ``t_ns``; the rest leave the table (which also bounds it)."""

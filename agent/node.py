@@ -1,20 +1,15 @@
 """``zflock agent --id I --run RUN [-e ENDPOINT] [SCENARIO]``: one robot — its ``Brain`` between its Zenoh inputs and outputs.
 
-The loop of both timing modes reads: receive (``Intake``: decode and check) -> inbox
-(``agent.inbox``) -> brain (``Brain.decide``, the pure laws) -> publish.
+Both timing modes loop: receive (``Intake``) -> inbox (``agent.inbox``) -> brain (``Brain.decide``,
+the pure laws) -> publish. In: its ``odom`` (true state from the world), its ``beta`` (obstacle
+agents, sent just before the odometry), the ``state`` keys of the grid cells around it, the
+world's ``status``. Out: its ``state`` (on its cell's key), ``cmd``, ``rx`` (the states it took in
+per tick), ``health``; liveliness token ``alive/robot/<id>``. Without a SCENARIO file it asks the
+world for the scenario and its start (``zflock.nodes.spec``): it needs nothing but the endpoint.
 
-Inputs: its ``odom`` (true state from the world), its ``beta`` (sensed obstacle agents, sent just
-before the odometry), the ``state`` keys of the grid cells around it, the world's ``status``.
-Outputs: its ``state`` (on its cell's key), ``cmd``, ``rx`` (the states it took in per tick) and
-``health``; liveliness token ``alive/robot/<id>``. Without a SCENARIO file the robot asks the
-world for the run's scenario and its own start (``zflock.nodes.spec``), so it needs nothing on
-its machine but the endpoint.
-
-Range limiting: the robot subscribes to ``state/<cx>/<cy>/*`` for the cells of
-``keys.cells_in_range(x, y, R + subscribe_margin, cell_size)`` only, and re-subscribes (new cells
-declared first, the old ones drained, then undeclared) once it has moved more than half the
-margin from where it subscribed, so the router drops far robots' states; ``Brain`` then applies
-the exact distance and hysteresis rule.
+Range limiting: it subscribes to ``state/<cx>/<cy>/*`` for the cells of ``keys.cells_in_range(x,
+y, R + subscribe_margin, cell_size)`` only, and re-subscribes (new cells first, the old ones
+drained, then undeclared) once it moved more than margin/2, so the router drops far robots' states.
 
 Timing (ARCHITECTURE.md, "Information model"): in lockstep, on odometry tick k the robot
 publishes its state k, then decides from exactly the tick k-1 states, waiting (bounded) for a
@@ -23,8 +18,10 @@ delivered it yet. In realtime it runs its own control loop at control_hz (x time
 second) with the latest odometry and neighbour states younger than stale_after; a step finishing
 after the next release is a deadline miss.
 
-Fault injection (``--drop-states P``): each received state message is dropped with probability P
-(seeded) before the brain sees it, as a lossy radio would; counted as ``injected_drop``.
+Untrusted input: every sample goes through the ``Intake``, then states and odometry through the
+inbox's ``Screen`` (plausibility, consistency, two senders) and news of the end through
+``agent.ending``; each refusal is a counted drop. Fault injection (``--drop-states P``): each
+received state is dropped with probability P (seeded), as a lossy radio would (``injected_drop``).
 """
 
 from __future__ import annotations
@@ -37,15 +34,19 @@ import zenoh
 
 from zflock import keys, protocol
 from zflock.agent.brain import Brain
-from zflock.agent.inbox import LockstepInbox, Radio, RealtimeInbox, RxLog
+from zflock.agent.ending import Ending
+from zflock.agent.inbox import LockstepInbox, Radio, RealtimeInbox, RxLog, Screen
 from zflock.config import Scenario, load_scenario
 from zflock.errors import ProtocolError, ScenarioError
 from zflock.layouts import initial_state
 from zflock.nodes import runner, spec
+from zflock.nodes.plausibility import claimed_robot
 from zflock.nodes.runner import Node, Waker, probability, run_id, tick_congestion
 from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session
 
 STATE_WAIT_S = 1.0  # lockstep: longest wait for an expected neighbour state (a dead one never comes)
+ODOM_AHEAD = 2  # lockstep: an odometry more ticks ahead of ours than this is no world's
+ASK_WORLD_S = 1.0  # confirming an end: the wait for the world's liveliness token
 HEALTH_EVERY_S = 1.0
 CHANNEL = 8192  # FifoChannel capacity: room for many ticks of states from one cell
 
@@ -78,7 +79,9 @@ class Robot:
         self.drops = node.drops
         self.log = node.log
         self.brain = Brain(rid, scn)
-        self.intake = protocol.Intake(run, scn.robots)
+        self.intake = protocol.Intake(run, scn.robots, len(scn.obstacles))
+        self.screen = Screen(scn, self.drops)  # physical plausibility of states and odometry
+        self.ending = Ending(scn, self.drops)  # which news of the run's end to believe
         rt = scn.runtime
         self.R = scn.params.R
         self.margin = rt.subscribe_margin
@@ -88,7 +91,7 @@ class Robot:
         self.radio = Radio(drop_states, scn.seed, rid)
         self.rx = RxLog()
         self.inbox: LockstepInbox | RealtimeInbox = (
-            RealtimeInbox(self.drops, round(rt.stale_after * 1e9)) if self.realtime else LockstepInbox(self.drops)
+            RealtimeInbox(self.drops, self.screen, round(rt.stale_after * 1e9)) if self.realtime else LockstepInbox(self.drops, self.screen)
         )
         self.congestion = tick_congestion(rt.mode)
         remote = zenoh.Locality.REMOTE
@@ -103,7 +106,6 @@ class Robot:
         self.cells: dict[keys.Cell, zenoh.Subscriber] = {}
         self.cell_subs: list[zenoh.Subscriber] = []
         self.sub_at: tuple[float, float] | None = None
-        self.finished = ""  # why the run ended for this robot ("" while it goes on)
         self.status_intake = protocol.Intake(run)  # the status callback's own: it runs on a Zenoh thread
         self.status_sub = session.declare_subscriber(keys.status(run), self.drops.guard(self._on_status, "status"))
         self.world_alive = session.liveliness().declare_subscriber(
@@ -124,14 +126,21 @@ class Robot:
         except ProtocolError as exc:
             self.drops.count(f"status_{exc.reason}", str(exc))
             return
-        if msg.state in ("done", "aborted"):
-            self.finished = f"world {msg.state}" + (f": {msg.reason}" if msg.reason else "")
+        if self.ending.status(msg, self.tick):
             self.waker.wake()
 
     def _on_world_alive(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
-            self.finished = "world gone"
+            self.ending.world_gone()
             self.waker.wake()
+
+    @property
+    def finished(self) -> str:
+        """Why the run ended for this robot ("" while it goes on); an end that needs confirming is confirmed here."""
+        if self.ending.to_confirm:  # main thread only: asks Zenoh whether the world's token is still there
+            replies = self.s.liveliness().get(keys.alive_node(self.run, "world"), timeout=ASK_WORLD_S)
+            self.ending.confirm(any(r.ok is not None for r in replies))
+        return self.ending.finished
 
     def close(self) -> None:
         """Before the session closes: no callback may touch it any more."""
@@ -143,7 +152,8 @@ class Robot:
     def resubscribe(self, x: float, y: float) -> None:
         want = keys.cells_in_range(x, y, self.radius, self.cell_size)
         for c in want - self.cells.keys():  # new ones first: no gap in coverage
-            self.cells[c] = self.s.declare_subscriber(keys.state_cell(self.run, c), zenoh.handlers.FifoChannel(CHANNEL))
+            # A ring drops the oldest when full: a flood on a cell costs states, never a stalled Zenoh thread.
+            self.cells[c] = self.s.declare_subscriber(keys.state_cell(self.run, c), zenoh.handlers.RingChannel(CHANNEL))
         for c in self.cells.keys() - want:
             sub = self.cells.pop(c)
             self._drain(sub, time.time_ns())  # what it already holds is still valid
@@ -182,10 +192,11 @@ class Robot:
         if not payload:
             return None  # our own wake-up
         try:
-            return self.intake.take(str(sample.key_expr), payload)
+            msg = self.intake.take(str(sample.key_expr), payload)
         except ProtocolError as exc:
             self.drops.count(f"odom_{exc.reason}", str(exc))
             return None
+        return msg if self.screen.odom(msg) else None
 
     def drain_betas(self, tick: int) -> None:
         while (sample := self.beta_sub.try_recv()) is not None:
@@ -208,20 +219,22 @@ class Robot:
     def _drain(self, sub: zenoh.Subscriber, now_ns: int) -> None:
         take, inbox, me = self.intake.take, self.inbox, self.id
         while (sample := sub.try_recv()) is not None:
+            key = str(sample.key_expr)
             try:
-                msg = take(str(sample.key_expr), sample.payload.to_bytes())
+                msg = take(key, sample.payload.to_bytes())
             except ProtocolError as exc:
-                self.drops.count(f"state_{exc.reason}", str(exc))
+                self.drops.count(f"state_{exc.reason}", str(exc), sender=claimed_robot(key, self.scn.robots))
                 continue
             if msg.id == me:  # our own id on another's key: never ours (we do not hear ourselves)
-                self.drops.count("state_own_id", str(sample.key_expr))
+                self.drops.count("state_own_id", key, sender=me)
                 continue
             delivered = self.radio.delivers()
+            if not inbox.add(msg, delivered):  # off its tick, implausible, a jump, a second sender: counted there
+                continue
             if delivered:  # an injected drop is a lost message: it stays out of the rx log, as on a lossy radio
                 self.rx.add(msg, now_ns)
             else:
                 self.drops.count("injected_drop")
-            inbox.add(msg, delivered)
 
     def drain_states(self) -> None:
         now = time.time_ns()
@@ -296,8 +309,8 @@ class Robot:
             odom = self.take_odom(sample)
             if odom is None:
                 continue
-            if self.counters["ticks"] and odom.tick <= self.tick:
-                self.drops.count("odom_stale", f"tick {odom.tick} after {self.tick}")
+            if self.counters["ticks"] and not self.tick < odom.tick <= self.tick + ODOM_AHEAD:
+                self.drops.count("odom_stale" if odom.tick <= self.tick else "odom_off_window", f"tick {odom.tick} after {self.tick}")
                 continue
             self.tick, self.t_ns = odom.tick, odom.t_ns
             self.lockstep_tick(odom)
@@ -323,6 +336,8 @@ class Robot:
         period = 1.0 / (rt.control_hz * rt.time_scale)  # wall seconds
         odom: protocol.Odometry | None = None
         seq = 0
+        # An odometry further ahead of ours than the world can have gone since is no world's.
+        ahead, rate, odom_at = max(1, round(rt.stale_after * rt.world_hz)), 2 * rt.world_hz * rt.time_scale, 0.0
         self.counters.update(deadline_misses=0, control_steps=0)
         release = time.monotonic()
         last_health = release
@@ -330,10 +345,11 @@ class Robot:
             delay = release - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+            now = time.monotonic()
             while (sample := self.odom_sub.try_recv()) is not None:
                 o = self.take_odom(sample)
-                if o is not None and (odom is None or o.tick > odom.tick):
-                    odom = o
+                if o is not None and (odom is None or odom.tick < o.tick <= odom.tick + ahead + rate * (now - odom_at)):
+                    odom, odom_at = o, now
             if odom is not None:
                 self.realtime_step(odom, seq)
                 seq += 1

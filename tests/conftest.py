@@ -1,12 +1,15 @@
-"""Shared fixtures: a slow per-robot reference of the lockstep information model."""
+"""Shared fixtures: a slow per-robot reference of the lockstep information model; the hypothesis
+profile of mutation runs. (Shared helpers that are not fixtures: ``tests/helpers``.)"""
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, Phase, settings
 
 from zflock import protocol
 from zflock.agent import control
@@ -15,6 +18,13 @@ from zflock.config import Scenario
 from zflock.layouts import initial_state
 from zflock.world.physics import apply_limits, rk4_step
 from zflock.world.tick import agents_to_messages
+
+if os.environ.get("ZFLOCK_MUTATION"):  # tests/mutation.sh: a failing example is enough, no shrinking; the same examples every run
+    settings.register_profile(
+        "mutation", phases=[Phase.explicit, Phase.reuse, Phase.generate], derandomize=True, database=None, deadline=None,
+        suppress_health_check=list(HealthCheck),
+    )
+    settings.load_profile("mutation")
 
 
 class Reference(NamedTuple):

@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import msgspec
 import numpy as np
 import pytest
+from helpers import lasting, record_sim, zflock
 from PIL import Image
 
 from zflock import keys, protocol, recording
@@ -30,17 +30,12 @@ from zflock.world.sim import simulate
 
 
 def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "zflock.tools.cli", "analyze", *args], capture_output=True, text=True, timeout=timeout, check=False)
+    return zflock("analyze", *args, timeout=timeout)
 
 
 def short(name: str, seconds: float, **changes):
     scn = load_scenario(name, seed=changes.pop("seed", 1))
-    return msgspec.structs.replace(scn, timing=Timing(dt=scn.timing.dt, duration=seconds), **changes)
-
-
-def record_sim(scn, path: Path, run: str = "sim"):
-    with recording.Recorder(path, recording.RunInfo.for_scenario(scn, run, "sim")) as rec:
-        return simulate(scn, recorder=rec, run=run)
+    return msgspec.structs.replace(lasting(scn, seconds), **changes)
 
 
 @pytest.fixture(scope="module")
@@ -201,7 +196,7 @@ def test_lockstep_recording_goals_and_exact_loss_counts(tmp_path, dead, skip_odd
     assert (st["count"], st["max"], st["mean"]) == (len(em.staleness), max(em.staleness), pytest.approx(np.mean(em.staleness))), f"{case}: {st}"
     assert c["age_ms"]["count"] == em.deliveries and 0.01 <= c["age_ms"]["p50"] <= 0.9, f"{case}: {c['age_ms']}"
     if dead is not None:
-        assert a.goals.robots == 6 and a.replay.present[-1].sum() == 6, a.goals
+        assert a.goals.robots == 7 and a.replay.present[-1].sum() == 6, f"the run's 7 robots, 6 alive at the end: {a.goals}"
     text = cli(str(path))
     assert text.returncode == 0 and "communication:" in text.stdout and f"{len(lost)} lost of {len(em.expected)}" in text.stdout, text.stdout
 
@@ -234,17 +229,40 @@ def test_undecodable_messages_are_counted_and_change_nothing(tmp_path):
     assert out.returncode == 0 and "messages dropped" in out.stdout, out.stdout
 
 
-def test_plots_write_valid_pngs_and_gif(tmp_path, free20):
+def test_plots_write_valid_pngs_and_gif_that_show_the_run(tmp_path, free20, monkeypatch, capsys):
+    """``zflock analyze --plots`` (its main, in this process, so matplotlib's figures can be looked
+    at as they are saved): every figure draws the run's data, the speed figure exactly the recorded
+    speeds. (Counting grey levels of the PNG passed on empty axes: tick labels and the frame have
+    more than 10.) Mutants killed: a figure saved before plotting, lines of the wrong series."""
+    import matplotlib.figure
+
+    from zflock.tools.analysis import plots
+    from zflock.tools.cli import main
+
     _scn, path, _res = free20
-    out = cli(str(path), "--plots", str(tmp_path / "plots"))
-    assert out.returncode == 0, out.stderr
+    drawn: dict[str, list[list[np.ndarray]]] = {}  # file -> per axes -> the y data of its lines
+    real_savefig = matplotlib.figure.Figure.savefig
+
+    def spy(fig, fname, *a, **kw):
+        if isinstance(fname, (str, Path)):  # the GIF's frames go to buffers
+            drawn[Path(fname).stem] = [[np.asarray(line.get_ydata(), float) for line in ax.get_lines()] for ax in fig.axes]
+        return real_savefig(fig, fname, *a, **kw)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", spy)
+    assert main(["analyze", str(path), "--plots", str(tmp_path / "plots")]) == 0, capsys.readouterr().err
     names = {"orientation", "linear_speed", "angular_speed", "u", "tau", "min_distance", "trajectories", "lyapunov"}
+    assert names <= set(drawn), f"figures saved: {sorted(drawn)}"
     for name in names:
-        f = tmp_path / "plots" / f"{name}.png"
-        with Image.open(f) as im:
+        with Image.open(tmp_path / "plots" / f"{name}.png") as im:
             im.verify()
-        with Image.open(f) as im:
-            assert im.format == "PNG" and im.size[0] > 300 and np.unique(np.asarray(im.convert("L"))).size > 10, f"{name}.png looks empty"
+        with Image.open(tmp_path / "plots" / f"{name}.png") as im:
+            assert im.format == "PNG" and im.size[0] > 300, f"{name}.png: {im.format} {im.size}"
+        data = [y for ax in drawn[name] for y in ax if y.size >= 10 and np.all(np.isfinite(y)) and np.ptp(y) > 0]
+        assert data, f"{name}.png: no axes shows a varying series of 10 or more points ({[[y.size for y in ax] for ax in drawn[name]]})"
+    rp = analyze.analyze(path).replay
+    idx = plots._samples(rp.ticks.size, plots.MAX_POINTS)
+    full = drawn["linear_speed"][0]  # the whole-run axes: one line per robot, in id order
+    assert len(full) == rp.n and all(np.array_equal(full[i], rp.v[idx, i]) for i in range(rp.n)), "linear_speed.png does not draw v_i(t)"
     with Image.open(tmp_path / "plots" / "flock.gif") as gif:
         assert gif.format == "GIF" and gif.n_frames > 10, gif.n_frames
 
@@ -305,3 +323,47 @@ def test_seq_gaps_counts_skipped_commands_per_robot_not_restarts():
     got = analyze.seq_gaps(ids, seqs)
     assert got == 3, f"seq_gaps({ids.tolist()}, {seqs.tolist()}) = {got}, expected 2 + 1"
     assert analyze.seq_gaps(np.zeros(0, np.int64), np.zeros(0, np.int64)) == 0
+
+
+def test_analyze_json_says_what_the_file_holds_and_lacks(tmp_path):
+    """``recording.invalid_samples`` counts the samples the recorder kept raw on _invalid and
+    ``corrupt_chunks`` the chunks skipped for a bad CRC or compressed data; the text report says
+    both. Mutants killed: either key fixed at 0, the invalid topic of another run counted."""
+    scn = short("paper-free", 0.3)
+    path = tmp_path / "kept.mcap"
+    rec = recording.Recorder(path, recording.RunInfo.for_scenario(scn, "sim", "sim"), chunk_bytes=2048)
+    simulate(scn, recorder=rec, run="sim")
+    for i in range(3):
+        rec.write_invalid(keys.odom("sim", i), "malformed: test", b"\xff" * (i + 1), time.time_ns())
+    rec.close()
+    doc = json.loads(cli(str(path), "--json").stdout)["recording"]
+    assert (doc["invalid_samples"], doc["corrupt_chunks"], doc["truncated"]) == (3, 0, False), doc
+    text = cli(str(path)).stdout
+    assert "kept 3 invalid samples" in text and "corrupt" not in text, text
+    data = bytearray(path.read_bytes())
+    at = len(data) // 2
+    data[at : at + 16] = bytes(16)
+    bad = tmp_path / "corrupt.mcap"
+    bad.write_bytes(bytes(data))
+    doc = json.loads(cli(str(bad), "--json").stdout)["recording"]
+    opened = recording.open_recording(bad)
+    read = sum(1 for _ in opened.messages())  # chunks are checked as they are read
+    assert doc["corrupt_chunks"] == opened.corrupt_chunks >= 1 and read < sum(rec.counts.values()), (doc, opened.corrupt_chunks, read)
+    out = cli(str(bad))
+    assert out.returncode == 0 and f"WARNING: {doc['corrupt_chunks']} corrupt chunks skipped" in out.stdout, out.stdout
+
+
+def test_bench_analyze_prints_its_table_in_a_tiny_mode(capsys):
+    """python -m zflock.tools.bench.analyze --robots 3 --duration 0.3 --repeat 1: its rows, in order,
+    with the analysis equal to the simulation (a value, not a speed)."""
+    from zflock.tools.bench import analyze as bench
+
+    assert bench.main(["--robots", "3", "--duration", "0.3", "--repeat", "1"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split() == ["measure", "result", "target"] and lines[-1].startswith("(cores:"), lines
+    rows = lines[1:-1]
+    written = 30 * (3 + 3 + 1) + 2 + 3  # odom + cmd per robot-tick, a graph per tick, two statuses, 10 Hz of scene
+    names = [f"analyze 3 robots, 0.3 s, dt 0.01 (30 ticks, {written} msgs)", "analyze goals == in-memory sim goals", "simulate + record",
+             "bytes on disk per robot-tick", f"Recorder.write throughput ({2000 * 7} msgs", "recorder chunks: messages per chunk"]
+    assert len(rows) == len(names) and all(r.startswith(n) for r, n in zip(rows, names)), rows
+    assert rows[1].split()[-2:] == ["True", "True"], rows[1]

@@ -22,8 +22,9 @@ from zflock.layouts import circles_positions, initial_state
         ("[params]\nR0 = -1.0", ["$.params.R0", "> 0"]),
         ("[params]\nU_M = 0.0", ["$.params.U_M"]),
         ("[params]\nr0 = nan", ["$.params.r0"]),
-        ("[params]\ntheta_r = nan", ["theta_r", "NaN"]),
-        ("[params]\ntheta_r = inf", ["theta_r", "finite"]),
+        # theta_r is bounded now (|theta_r| <= 1e6): NaN and inf fail the bound, still naming the key
+        ("[params]\ntheta_r = nan", ["$.params.theta_r"]),
+        ("[params]\ntheta_r = inf", ["$.params.theta_r"]),
         ("[params]\na = 7.0", ["params.a"]),
         ("[params]\neps1 = 3.5", ["params.eps1"]),
         ("[params]\neps2 = 9.0", ["params.eps2"]),
@@ -37,7 +38,7 @@ from zflock.layouts import circles_positions, initial_state
         ('[init]\nlayout = "random"\nlink = 2.0\nspacing = 3.0', ["link", "spacing", "$.init"]),
         ('[init]\nlayout = "circles"\ntheta_range = [1.0, 0.0]', ["theta_range", "$.init"]),
         ('[init]\nlayout = "explicit"\n[[init.robot]]\ny = 1.0', ["`x`", "$.init.robot[0]"]),
-        ('[init]\nlayout = "explicit"\n[[init.robot]]\nx = 0.0\ny = nan', ["y", "NaN"]),
+        ('[init]\nlayout = "explicit"\n[[init.robot]]\nx = 0.0\ny = nan', ["$.init.robot[0].y"]),
         ("[params\n", ["not valid TOML"]),
     ],
 )

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import math
 
+import msgspec
 import numpy as np
 import pytest
+from helpers import paper
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -166,11 +168,43 @@ def test_distance_tolerance_outside_the_sensitive_places(r, rel, was, initial):
         assert control.hysteresis_edges(w, a, i, P)[0] == control.hysteresis_edges(w, b, i, P)[0], f"r={r} r2={r2}"
 
 
+def test_gradient_is_zero_at_zero_distance_and_live_below_one():
+    """Two robots at one point: no direction, so no gradient (exactly 0, not whatever memory held);
+    with r0 < 1 the repulsive branch acts below r = 1 too. Mutants killed: np.divide without out=,
+    where=r > 1."""
+    q = np.array([[1.0, 2.0], [3.0, -1.0]])
+    for _ in range(20):  # fresh allocations each time: uninitialised memory is not always 0
+        assert np.array_equal(control.coordination_gradient(q, q.copy(), P), np.zeros((2, 2))), "grad at r = 0"
+    near = LawParams(r0=0.5, a=2.5, A=6.0, R0=8.0, eps1=0.5, eps2=2.0)
+    g = control.coordination_gradient(np.array([[0.8, 0.0]]), np.zeros((1, 2)), near)
+    assert g[0, 0] == control.phi(np.array([0.8]), near)[0] < 0 and g[0, 1] == 0.0, g
+
+
+def test_shared_empty_agents_cannot_be_written():
+    """empty_agents() is one set shared by every caller: read-only, or one caller's write would reach all."""
+    agents = control.empty_agents()
+    assert all(a.size == 0 and not a.flags.writeable for a in agents), [a.flags.writeable for a in agents]
+    with pytest.raises(ValueError):
+        agents.v[...] = 1.0
+
+
+def test_projection_heading_straight_at_the_centre_takes_the_papers_else_branch():
+    """alpha = 0 (heading at the centre): the paper's rule 'theta + alpha - pi/2 if alpha > 0 else
+    theta + alpha + pi/2' gives theta + pi/2. Mutant killed: alpha >= 0."""
+    b = control.project_on_circle(np.zeros((1, 2)), np.zeros(1), np.ones(1), np.zeros(1), np.zeros(1), np.array([[5.0, 0.0]]), np.ones(1))
+    assert b.theta[0] == np.pi / 2, b.theta
+
+
 def test_sensitive_places_cover_the_support_and_thresholds():
     r = np.array([P.r0, 2.0, P.a, 4.5, P.A, 7.0, P.R0, 9.0, P.R - P.eps2, P.eps1, 0.5])
     assert control.phi_support(r, P).tolist() == [True, True, True, False, True, True, True, False, True, True, False]
     assert control.near_edge_thresholds(r, P).tolist() == [True, False, False, False, True, False, True, False, True, True, False]
     assert not control.near_edge_thresholds(np.array([P.R * (1 + 1e-6)]), P)[0]
+    # the widened spans are closed at both ends (mutants: >= -> >, <= -> <)
+    tol = control.DISTANCE_REL_TOL
+    edges = np.array([P.r0 / (1.0 + tol), P.a / (1.0 - tol), P.A / (1.0 + tol), P.R0 / (1.0 - tol)])
+    assert control.phi_support(edges, P).all(), edges
+    assert not control.phi_support(np.nextafter(edges[[0, 2]], 0), P).any() and not control.phi_support(np.nextafter(edges[[1, 3]], 99), P).any()
 
 
 # --------------------------------------------------------------------------- bounds of the laws
@@ -199,14 +233,58 @@ def law_inputs(draw):
     )
 
 
+def test_the_papers_constants_as_readings_gives_them():
+    """I0 and p1, p2 from an independent quadrature (tests/helpers/paper.py) equal READINGS.md's
+    numbers and the code's bump; the peak of phi is p1 at s0. Mutants killed: h1 = a - r0, I0 off,
+    phi_max taking min(|p1|, |p2|) (with unequal widths below)."""
+    assert paper.I0 == pytest.approx(1.20690, abs=5e-6) and control.I0 == pytest.approx(paper.I0, rel=1e-12), (paper.I0, control.I0)
+    p1, p2 = paper.bump_peaks(P)
+    assert (round(p1, 4), round(p2, 4)) == (-12.4285, 12.4285), (p1, p2)
+    b = control.bump(P)
+    assert (b.p1, b.p2) == (pytest.approx(p1, rel=1e-12), pytest.approx(p2, rel=1e-12)) and control.phi(np.array([b.s0]), P)[0] == b.p1
+    uneven = LawParams(r0=1.0, a=2.0, A=6.0, R0=8.0, eps1=1.0, eps2=1.0)  # h1 = 0.5, h2 = 1: |p1| = 2 |p2|
+    assert control.phi_max(uneven) == pytest.approx(paper.phi_max(uneven), rel=1e-12) == 2 * paper.bump_peaks(uneven)[1]
+
+
+@settings(max_examples=50, deadline=None)
+@given(p=params_strategy, n=st.integers(0, 30), n_obs=st.integers(0, 5), ddot=st.floats(-50, 50), spread=st.floats(0, 20))
+def test_bounds_are_the_papers_formulas(p, n, n_obs, ddot, spread):
+    """bounds.speed_bound / heading_bound against the formulas derived in tests/helpers/paper.py.
+    Mutants killed: n_i + n_obs -> n_i - n_obs or n_i alone, + M1 dropped, abs() dropped, k_theta missing."""
+    p = msgspec.structs.replace(p, M1=1.7, L2=0.5, M2=0.6, k_theta=2.5)  # distinct constants: a swapped name shows
+    got_u = float(bounds.speed_bound(n, n_obs, p))
+    assert got_u == pytest.approx(float(paper.speed_bound(n + n_obs, p)), rel=1e-9), f"{p} n={n} n_obs={n_obs}: {got_u}"
+    got_tau = float(bounds.heading_bound(ddot, spread, p))
+    assert got_tau == pytest.approx(float(paper.heading_bound(ddot, spread, p)), rel=1e-12), f"{p} ddot={ddot} spread={spread}: {got_tau}"
+
+
+def test_the_bounds_are_attained():
+    """The bounds are tight, so a law larger than the paper's (or a bound smaller) fails at once.
+    u: one neighbour at the peak of repulsion s0, straight behind (the robot heads away from it),
+    the neighbour much faster (sigma1 at -M1): u = |p1| + M1. tau: theta_r'' > 0, w far below
+    theta_r', every heading difference -spread: tau = theta_r'' + M2 + k_theta spread."""
+    b = control.bump(P)
+    z = np.zeros(1)
+    u = control.speed_law(z, z, np.array([[b.s0, 0.0]]), np.zeros(1, np.int64), np.zeros((1, 2)), np.array([10.0]), P)
+    want = float(paper.speed_bound(1, P))
+    assert u[0] == pytest.approx(want, rel=1e-12), f"u {u[0]} vs the bound (|p1| + M1) {want}"
+    spread, ddot = 0.7, 0.4
+    tau = control.heading_law(np.array([0.0]), np.array([-10.0]), np.zeros(2, np.int64), np.array([spread, spread]), np.array([spread]),
+                              np.array([0.0]), np.array([ddot]), P)
+    want = float(paper.heading_bound(ddot, spread, P))
+    assert tau[0] == pytest.approx(want, rel=1e-12), f"tau {tau[0]} vs the bound {want}"
+
+
 @settings(max_examples=300, deadline=None)
 @given(inp=law_inputs())
 def test_commands_within_the_paper_bounds(inp):
+    """Every command within the paper's bound for its own n_i (robot edges + sensed agents), the
+    bound derived independently (tests/helpers/paper.py), not the code's ``bounds``."""
     cmd = control.commands(**inp)
     m = inp["theta"].size
     n = np.bincount(inp["owner"], minlength=m)
     n_obs = np.bincount(inp["beta_owner"], minlength=m)
-    bound_u = bounds.speed_bound(n, n_obs, P)
+    bound_u = paper.speed_bound(n + n_obs, P)
     # The leader's own law, used while it senses nothing, is bounded by M1 alone.
     bound_u = np.where(inp["is_leader"] & (n_obs == 0), np.maximum(bound_u, P.M1), bound_u)
     assert np.all(np.abs(cmd.u) <= bound_u * (1 + 1e-12) + 1e-12), f"|u|={np.abs(cmd.u)} bound={bound_u} inputs={inp}"
@@ -214,7 +292,7 @@ def test_commands_within_the_paper_bounds(inp):
     spread = np.abs(theta - cmd.theta_ref)
     np.maximum.at(spread, inp["owner"], np.abs(theta[inp["owner"]] - inp["theta_nb"]))
     ref_ddot = np.where(n_obs > 0, np.bincount(inp["beta_owner"], inp["beta"].theta_ddot, m) / np.maximum(n_obs, 1), 0.0)
-    bound_tau = bounds.heading_bound(ref_ddot, spread, P)
+    bound_tau = paper.heading_bound(ref_ddot, spread, P)
     assert np.all(np.abs(cmd.tau) <= bound_tau * (1 + 1e-12) + 1e-12), f"|tau|={np.abs(cmd.tau)} bound={bound_tau} inputs={inp}"
 
 
@@ -241,6 +319,54 @@ def test_speed_law_equals_the_textbook_form_bit_for_bit(inp, repulsive):
     per_edge = -along - control.saturate(v[owner] - v_nb, P.L1, P.M1)
     expect = np.bincount(owner, weights=per_edge, minlength=theta.size)
     assert np.array_equal(got, expect), f"got {got} expected {expect} for {inp}"
+
+
+@settings(max_examples=200, deadline=None)
+@given(inp=law_inputs())
+def test_commands_equal_the_papers_laws_written_out(inp):
+    """commands() against the laws composed here from their textbook parts (READINGS): robot edges
+    with both branches of U, obstacle agents with the repulsive branch only, the leader law only
+    while sensing nothing, and theta_r, theta_r', theta_r'' replaced by the means over the sensed
+    agents. Mutants killed: obstacles attracting (repulsive_only dropped or False), the speed
+    law's default made repulsive, the leader condition, the reference means, w + theta_r'."""
+    m = inp["theta"].size
+    theta, v, w, q = inp["theta"], inp["v"], inp["w"], inp["q"]
+    owner, bo, beta = inp["owner"], inp["beta_owner"], inp["beta"]
+
+    def edge_sum(own, q_other, v_other, repulsive):
+        grad = control.coordination_gradient(q[own], q_other, P, repulsive_only=repulsive)
+        along = grad[:, 0] * np.cos(theta[own]) + grad[:, 1] * np.sin(theta[own])
+        return np.bincount(own, weights=-along - control.saturate(v[own] - v_other, P.L1, P.M1), minlength=m)
+
+    n_obs = np.bincount(bo, minlength=m)
+    sensing = n_obs > 0
+    follower = edge_sum(owner, inp["q_nb"], inp["v_nb"], False) + edge_sum(bo, beta.q, beta.v, True)
+    u = np.where(inp["is_leader"] & ~sensing, -control.saturate(v - inp["v_r"], P.L1, P.M1), follower)
+
+    def mean(x, default):
+        return np.where(sensing, np.bincount(bo, weights=x, minlength=m) / np.maximum(n_obs, 1), default)
+
+    ref, ref_dot, ref_ddot = mean(beta.theta, inp["theta_r"]), mean(beta.theta_dot, inp["theta_r_rate"]), mean(beta.theta_ddot, 0.0)
+    n1 = np.bincount(owner, minlength=m) + 1.0
+    consensus = n1 * theta - np.bincount(owner, weights=inp["theta_nb"], minlength=m) - ref
+    tau = ref_ddot - control.saturate(w - ref_dot, P.L2, P.M2) - P.k_theta / n1 * consensus
+    got = control.commands(**inp)
+    assert got.sensing.dtype == bool and np.array_equal(got.sensing, sensing), got.sensing
+    assert np.allclose(got.u, u, rtol=1e-12, atol=1e-12) and np.allclose(got.tau, tau, rtol=1e-12, atol=1e-12), f"u {got.u} vs {u}, tau {got.tau} vs {tau}"
+    assert np.array_equal(got.theta_ref, ref), (got.theta_ref, ref)
+    if not bo.size:  # "to the bit" (commands' comment): -0.0 + 0.0 is +0.0, as adding the empty obstacle sum gives
+        assert not np.any(np.signbit(got.u) & (got.u == 0) & ~inp["is_leader"]), got.u
+
+
+def test_saturate_with_l_equal_m_is_the_clip_and_phi_repulsive_is_phi_below_a():
+    """L = M (the READINGS default) is the plain clip; the repulsive-only phi is phi's own (r0, a)
+    branch for any widths. Mutants killed: L >= M -> L > M (0/0 in the tail), (r - s0) * h1, r + s0."""
+    assert control.saturate(np.array([2.0, -3.0, 0.5]), 1.0, 1.0).tolist() == [1.0, -1.0, 0.5]
+    for p in (LawParams(r0=1.0, a=4.0, A=6.0, R0=8.0, eps1=1.0, eps2=2.0), LawParams(r0=0.5, a=1.5, A=6.0, R0=8.0, eps1=0.5, eps2=2.0)):
+        r = np.linspace(0.0, p.a + 1.0, 501)
+        full = control.phi(r, p)
+        rep = control.phi(r, p, repulsive_only=True)
+        assert np.array_equal(rep[r < p.a], full[r < p.a]) and np.all(rep[r >= p.a] == 0) and rep.min() < 0, p
 
 
 def test_leader_law():

@@ -1,19 +1,25 @@
-"""The Docker demo: the compose file validates offline and every service runs a valid zflock command.
+"""The Docker demo: the compose file validates offline, every service runs a valid zflock command,
+and (slow) the image builds and the demo runs to its end under podman.
 
-No Docker engine runs here, so the image is not built; `docker-compose config -q` (Debian's
-docker-compose, installed by .ci/run) validates the file, and each service's command is parsed
-by zflock's own argument parser, so a renamed flag breaks this test rather than the demo.
+`docker-compose config -q` (Debian's docker-compose, installed by .ci/run) validates the file,
+and each service's command is parsed by zflock's own argument parser, so a renamed flag breaks
+this test rather than the demo. No Docker engine runs on the development machines; the slow test
+uses Debian's podman behind its Docker API on a private socket, with a base image made from
+Debian packages by mmdebstrap (no image registry needed), as ../shared/PLATFORM.md describes.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import json
+import os
 import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
+from helpers import CLI, until
 
 from zflock import config
 from zflock.tools.cli import COMMANDS
@@ -66,4 +72,72 @@ def test_dockerfile_installs_the_project_and_runs_zflock() -> None:
     text = (ROOT / "docker" / "Dockerfile").read_text()
     assert "pip install /opt/zflock" in text and 'ENTRYPOINT ["zflock"]' in text, text
     ignored = (ROOT / ".dockerignore").read_text().split()
-    assert "runs/" in ignored and ".git" in ignored, f".dockerignore: {ignored}"
+    for must in ("runs/", ".git", "**/.venv", "**/venv", "**/node_modules"):
+        assert must in ignored, f".dockerignore lacks {must}: {ignored}"
+
+
+# --------------------------------------------------------------------------- the demo, run (slow)
+
+ULIMITS = ["--ulimit", "nofile=20000:20000", "--ulimit", "nproc=4096:4096"]  # podman here refuses to copy the host's
+CA = "/etc/ssl/certs/ca-certificates.crt"  # pip inside the build verifies PyPI with the host's bundle
+
+
+def _tools_or_skip() -> None:
+    if os.geteuid() != 0:
+        pytest.skip("needs root: podman's system service and mmdebstrap run as root here")
+    missing = [t for t in ("podman", "mmdebstrap", "docker-compose") if shutil.which(t) is None]
+    if missing:
+        pytest.skip(f"{', '.join(missing)} not installed (apt-get install -y podman mmdebstrap docker-compose)")
+
+
+def _sh(argv: list[str], timeout: float, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run(argv, capture_output=True, text=True, timeout=timeout, **kw)
+
+
+@pytest.mark.slow
+def test_the_demo_builds_and_runs_to_its_end_under_podman(tmp_path):
+    """mmdebstrap base -> the project's image -> `docker-compose up --abort-on-container-exit
+    --exit-code-from world` through podman: returns 0 by itself, the recording is owned by the
+    user the demo ran as, and it analyses to the same goals as `zflock sim` of the scenario."""
+    _tools_or_skip()
+    tag = f"zflock-test-{os.getpid()}"
+    base = tmp_path / "base.tar"
+    r = _sh(["mmdebstrap", "--variant=minbase", "--include=python3,python3-venv,python3-pip,ca-certificates,passwd", "bookworm", str(base)], 600)
+    if r.returncode != 0:
+        pytest.skip(f"mmdebstrap could not make a Debian base (no mirror?): {r.stderr[-800:]}")
+    service = None
+    try:
+        r = _sh(["podman", "import", "--change", "ENV PIP_BREAK_SYSTEM_PACKAGES=1", str(base), f"{tag}-base"], 300)
+        assert r.returncode == 0, r.stderr
+        r = _sh(["podman", "build", "--build-arg", f"BASE=localhost/{tag}-base", "-f", "docker/Dockerfile", "-t", f"{tag}:latest",
+                 "-v", f"{CA}:{CA}:ro", *ULIMITS, "."], 900, cwd=ROOT)
+        assert r.returncode == 0, f"podman build: {r.stdout[-2000:]}\n{r.stderr[-2000:]}"
+        scn = config.load_scenario("paper-free", duration=10.0)
+        (tmp_path / "short.toml").write_text(config.to_toml(scn))
+        r = _sh([*CLI, "compose", str(tmp_path / "short.toml"), "-o", str(tmp_path / "demo" / "compose.yaml")], 60)
+        assert r.returncode == 0, r.stderr
+        runs = tmp_path / "runs"
+        runs.mkdir()
+        os.chown(runs, 1000, 1000)  # "the user": the compose file's default 1000:1000
+        sock = tmp_path / "podman.sock"
+        service = subprocess.Popen(["podman", "system", "service", "--time=0", f"unix://{sock}"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        until(sock.exists, 30, "podman's API socket")
+        env = {**os.environ, "DOCKER_HOST": f"unix://{sock}", "ZFLOCK_RUNS": str(runs), "ZFLOCK_RUN": "t1", "ZFLOCK_IMAGE": f"{tag}:latest"}
+        compose = ["docker-compose", "-f", str(tmp_path / "demo" / "compose.yaml"), "-p", tag]
+        up = _sh([*compose, "up", "--abort-on-container-exit", "--exit-code-from", "world"], 600, env=env)
+        _sh([*compose, "down"], 120, env=env)
+        exits = [x for x in up.stdout.splitlines() if "exited with code" in x or "Aborting" in x or "WARNING" in x or "ERROR" in x]
+        assert up.returncode == 0, f"compose up: rc {up.returncode}\n" + "\n".join(exits[-30:]) + f"\n{up.stderr[-2000:]}"
+        mcap = runs / "t1.mcap"
+        assert mcap.stat().st_uid == 1000, f"{mcap} owned by uid {mcap.stat().st_uid}, not the user it ran as (1000)"
+        got = json.loads(_sh([*CLI, "analyze", str(mcap), "--json"], 300).stdout)
+        want = json.loads(_sh([*CLI, "sim", str(tmp_path / "short.toml"), "--json", "--no-record"], 300).stdout)
+        same = [k for k in ("t_heading_s", "t_speed_s", "d_min", "connected", "max_abs_u", "max_abs_tau", "robots", "ticks")]
+        assert {k: got[k] for k in same} == {k: want[k] for k in same}, f"compose demo {got} != zflock sim {want}"
+        assert got["recording"]["status"]["state"] == "done", got["recording"]["status"]
+    finally:
+        if service is not None:
+            service.terminate()
+            service.wait(30)
+        for image in (f"{tag}:latest", f"{tag}-base"):
+            _sh(["podman", "rmi", "-f", image], 120)

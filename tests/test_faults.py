@@ -18,7 +18,8 @@ import time
 from pathlib import Path
 
 import pytest
-from test_runtime import CLI, check_equals_sim, goals_failed, write_scenario, zflock_run
+from helpers import CLI, write_scenario
+from test_runtime import check_equals_sim, goals_failed, zflock_run
 
 from zflock.config import load_scenario
 from zflock.recording import open_recording

@@ -102,12 +102,17 @@ def test_robot_counts_hostile_states_and_keeps_working(peers):
         (b"{}", 1, "state_invalid"),
         (b'{"type":"state"}', 1, "state_invalid"),
         (protocol.encode(_state(1, 0, st, run="other")), 1, "state_wrong_run"),
-        (good.replace(b'"x":', b'"x":1e999,"_x":'), 1, "state_invalid"),  # x = inf: msgspec refuses it as out of range
+        (good.replace(b'"x":', b'"x":1e999,"_x":'), 1, "state_non_finite"),  # x = inf on the wire (msgspec: number out of range)
         (protocol.encode(_odom(1, 0, st)), 1, "state_wrong_type"),
         (protocol.encode(_state(2, 0, st)), 1, "state_id_mismatch"),  # key says robot 1
         (protocol.encode(_state(0, 0, st)), 0, "state_own_id"),  # someone else claiming our id
         (protocol.encode(msgspec.structs.replace(_state(1, 0, st), id=99)), 99, "state_bad_id"),  # no such robot
         (protocol.encode(msgspec.structs.replace(_state(1, 0, st), tick=2**40)), 1, "state_off_tick"),
+        (protocol.encode(_state(1, 5, st)), 1, "state_off_tick"),  # within the run, yet not tick k-1 or k
+        # Plausibility (zflock.nodes.plausibility): finite but absurd, a jump, a second sender.
+        (protocol.encode(msgspec.structs.replace(_state(1, 0, st), v=1e300, theta=1e300)), 1, "state_implausible"),
+        (protocol.encode(msgspec.structs.replace(_state(1, 0, st), x=float(st.x[1]) + 5.0)), 1, "state_jump"),  # tick 0 again, 5 m away
+        (protocol.encode(msgspec.structs.replace(_state(1, 0, st), v=float(st.v[1]) + 0.1)), 1, "state_two_senders"),  # tick 0 again, other v
     ]
     for payload, sender, _ in hostile:
         put(payload, sender)
@@ -179,7 +184,7 @@ def test_world_counts_hostile_commands(peers):
     _until(lambda: taken, step=lambda: (b.put(keys.cmd(RUN, 3), good), pump()), what="a first command")
     hostile = [
         (3, b"\xff\xfe", "cmd_malformed"),
-        (3, good.replace(b'"u":0.1', b'"u":1e999'), "cmd_invalid"),
+        (3, good.replace(b'"u":0.1', b'"u":1e999'), "cmd_non_finite"),
         (3, good.replace(RUN.encode(), b"elsewhere"), "cmd_wrong_run"),
         (99, protocol.encode(protocol.Command(run=RUN, tick=0, t_ns=0, id=99, u=0, tau=0)), "cmd_bad_id"),  # id >= N
         (3, protocol.encode(protocol.Command(run=RUN, tick=0, t_ns=0, id=4, u=0, tau=0)), "cmd_id_mismatch"),
@@ -211,13 +216,17 @@ def test_recorder_process_keeps_hostile_samples_apart(tmp_path):
         with zenoh.open(_peer(connect=ep)) as s:
             alive = s.liveliness().declare_subscriber(keys.alive_node(RUN, "recorder"), zenoh.handlers.FifoChannel(8), history=True)
             _until(lambda: alive.try_recv() is not None, timeout_s=30, what="the recorder's liveliness token")
-            status = lambda state: protocol.encode(protocol.WorldStatus(run=RUN, tick=0, t_ns=0, state=state, ticks=10))
+            # The run's own tick count, and "done" at its end: the recorder ends only on a status the world can have sent.
+            ticks = load_scenario("paper-free").ticks
+            status = lambda state, tick=0: protocol.encode(
+                protocol.WorldStatus(run=RUN, tick=tick, t_ns=round(tick * 0.01 * 1e9), state=state, ticks=ticks)
+            )
             s.put(keys.status(RUN), status("waiting"))
             bad = [b"not json", b'{"type":"odom"}', protocol.encode(protocol.Odometry(run=RUN, tick=0, t_ns=0, id=500, x=0, y=0, theta=0, v=0, w=0))]
             for p in bad:
                 s.put(keys.odom(RUN, 1), p)
             s.put(keys.odom(RUN, 1), protocol.encode(protocol.Odometry(run=RUN, tick=0, t_ns=0, id=1, x=1, y=2, theta=0, v=0, w=0)))
-            s.put(keys.status(RUN), status("done"))
+            s.put(keys.status(RUN), status("done", ticks))
         proc.wait(timeout=30)
     finally:
         if proc.poll() is None:

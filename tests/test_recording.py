@@ -6,12 +6,12 @@ files are read back with the plain ``mcap`` reader as well as with ``zflock.reco
 
 from __future__ import annotations
 
+import collections
 import json
 import math
-import selectors
+import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -19,6 +19,8 @@ import jsonschema
 import msgspec
 import numpy as np
 import pytest
+import zenoh
+from helpers import CLI, client_conf, free_port, stop_all, until, zflock
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
@@ -212,105 +214,148 @@ def test_time_based_flush_bounds_what_a_kill_loses(tmp_path):
     rec.close()
 
 
-WRITER = r"""
-import signal, sys, time
-from zflock import config, keys, protocol, recording
-run, path, mode = "kill", sys.argv[1], sys.argv[2]
-scn = config.load_scenario("paper-free")
-rec = recording.Recorder(path, recording.RunInfo.for_scenario(scn, run, "realtime"))
-stop = False
-if mode == "term":
-    def on_term(signum, frame):  # as the record process does: close (deferred if mid-write), then stop
-        global stop
-        rec.close()
-        stop = True
-    signal.signal(signal.SIGTERM, on_term)
-n, dt = scn.robots, scn.timing.dt
-okeys = [keys.odom(run, i) for i in range(n)]
-ckeys = [keys.cmd(run, i) for i in range(n)]
-start = time.monotonic()
-k = 0
-while not stop:
-    t_ns = round(k * dt * 1e9)
-    for i in range(n):
-        rec.write(okeys[i], protocol.Odometry(run=run, tick=k, t_ns=t_ns, id=i, x=4.0 * i, y=0.01 * k, theta=1.5, v=1.0, w=0.0))
-    for i in range(n):
-        rec.write(ckeys[i], protocol.Command(run=run, tick=k, t_ns=t_ns, id=i, u=0.1, tau=-0.1, neighbours=[], neighbour_ticks=[]))
-    rec.write(keys.graph(run), protocol.Graph(run=run, tick=k, t_ns=t_ns))
-    print(k, flush=True)
-    k += 1
-    delay = start + k * dt - time.monotonic()  # realtime pace: one tick per dt of wall time
-    if delay > 0:
-        time.sleep(delay)
-rec.close()
-"""
+# --------------------------------------------------------------------------- the real `zflock record`, killed
+
+# Simulated time runs at 1 / PACE of wall time: 0.5 s of wall (the flush interval) then holds
+# 0.5 / PACE s of data, and the rest of the 0.5 s allowed absorbs the delivery lag router -> recorder.
+PACE = 1.1
+KILL_TICK = 250  # 2.5 s of simulated time: several chunks closed by time, none by size
 
 
-def _start_writer(path: Path, mode: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", WRITER, str(path), mode], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+class _Feed:
+    """A router and the real ``zflock record`` (both OS processes); this test publishes a 15-robot run at ~real time."""
+
+    def __init__(self, tmp_path: Path, run: str) -> None:
+        self.run = run
+        self.path = tmp_path / f"{run}.mcap"
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.router = subprocess.Popen([*CLI, "router", "-l", self.endpoint], stdout=open(tmp_path / "router.log", "wb"), stderr=subprocess.STDOUT)
+        self.log = tmp_path / "recorder.log"
+        self.recorder = subprocess.Popen([*CLI, "record", "paper-free", "--run", run, "--out", str(self.path), "-e", self.endpoint],
+                                         stdout=open(self.log, "wb"), stderr=subprocess.STDOUT)
+        self.session = until(self._open, 30, f"a session to the router at {self.endpoint}")
+        token = self.session.liveliness().declare_subscriber(keys.alive_node(run, "recorder"), history=True)
+        until(lambda: token.try_recv() is not None or self.recorder.poll() is not None, 60, "the recorder's liveliness token")
+        assert self.recorder.poll() is None, self.log.read_text()
+        self.seen = self.session.declare_subscriber(keys.graph(run), zenoh.handlers.FifoChannel(100000))  # what the router delivered
+        self.last_seen = -1
+        self.scn = load_scenario("paper-free")
+
+    def _open(self):
+        try:
+            return zenoh.open(client_conf(self.endpoint))
+        except zenoh.ZError:
+            return None
+
+    def publish_until(self, tick: int) -> None:
+        """Ticks 0..tick, one every PACE x dt of wall time: 15 odometries, 15 commands and a graph each."""
+        run, n, dt = self.run, self.scn.robots, self.scn.timing.dt
+        pubs = [self.session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
+                for k in [*(keys.odom(run, i) for i in range(n)), *(keys.cmd(run, i) for i in range(n)), keys.graph(run)]]
+        start = time.monotonic()
+        for k in range(tick + 1):
+            t_ns = round(k * dt * 1e9)
+            for i in range(n):
+                pubs[i].put(protocol.encode(protocol.Odometry(run=run, tick=k, t_ns=t_ns, id=i, x=4.0 * i, y=0.01 * k, theta=1.5, v=1.0, w=0.0)))
+            for i in range(n):
+                pubs[n + i].put(protocol.encode(protocol.Command(run=run, tick=k, t_ns=t_ns, id=i, u=0.1, tau=-0.1, seq=k)))
+            pubs[-1].put(protocol.encode(protocol.Graph(run=run, tick=k, t_ns=t_ns)))
+            delay = start + (k + 1) * dt * PACE - time.monotonic()  # the workload's pace, not synchronisation
+            if delay > 0:
+                time.sleep(delay)
+        self.drain_seen()
+
+    def drain_seen(self) -> int:
+        while (x := self.seen.try_recv()) is not None:
+            self.last_seen = max(self.last_seen, msgspec.json.decode(x.payload.to_bytes())["tick"])
+        return self.last_seen
+
+    def close(self) -> None:
+        self.session.close()
+        stop_all(self.recorder)
+        self.router.terminate()
+        self.router.wait(timeout=30)
 
 
-def _wait_for_tick(proc: subprocess.Popen, tick: int, timeout: float = 60.0) -> int:
-    """Read the writer's tick reports until ``tick``; the last tick it reported."""
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
-    deadline = time.monotonic() + timeout
-    last = -1
-    while last < tick:
-        left = deadline - time.monotonic()
-        assert left > 0 and proc.poll() is None, f"writer stuck at tick {last} (rc {proc.poll()}): {proc.stderr.read() if proc.poll() is not None else ''}"
-        if sel.select(timeout=left):
-            line = proc.stdout.readline()
-            if line:
-                last = int(line)
-    sel.close()
-    return last
+def _chunk_end_times(path: Path) -> list[int]:
+    """message_end_time of every complete chunk, in file order (a truncated tail ends the scan)."""
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    ends = []
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, skip_magic=False, emit_chunks=True).records:
+                if isinstance(record, Chunk) and record.message_end_time:
+                    ends.append(record.message_end_time)
+        except Exception:  # noqa: BLE001 - the cut-off end of a killed writer's file
+            pass
+    return ends
 
 
-def test_sigkill_loses_at_most_about_a_second_and_analyze_reads_the_rest(tmp_path):
-    path = tmp_path / "killed.mcap"
-    proc = _start_writer(path, "kill")
+def _odom_ticks(rec: recording.Recording, run: str) -> list[int]:
+    return sorted(msgspec.json.decode(p)["tick"] for _t, p, _l, _p in rec.messages([keys.channel(keys.odom(run, 0))]))
+
+
+def test_sigkill_of_zflock_record_loses_at_most_half_a_second_and_analyze_reads_the_rest(tmp_path):
+    """The real recorder process, SIGKILLed mid-run, keeps every tick up to at most 0.5 s of
+    simulated time before the last one the router had delivered. Mutants killed: FLUSH_INTERVAL_S
+    = 1.0 (loses ~0.9 s), flushing by size only (loses everything: 2.5 s of this run fits in one chunk)."""
+    feed = _Feed(tmp_path, "kill")
     try:
-        last = _wait_for_tick(proc, 300)
+        feed.publish_until(KILL_TICK)
+        os.kill(feed.recorder.pid, signal.SIGKILL)
+        feed.recorder.wait(timeout=30)
+        delivered = feed.drain_seen()
     finally:
-        proc.kill()
-        proc.wait(timeout=30)
-    rec = recording.open_recording(path)
-    assert rec.truncated and "truncated" in rec.note and rec.end_offset <= path.stat().st_size, rec.note
-    odom = keys.channel(keys.odom("kill", 0))
-    ticks = {msgspec.json.decode(p)["tick"] for t, p, _l, _p in rec.messages([odom])}
-    # The writer reported tick `last` written; at 100 ticks/s one second is 100 ticks.
-    assert max(ticks) >= last - 100 and ticks == set(range(max(ticks) + 1)), f"last reported {last}, readable up to {max(ticks)}"
-    out = subprocess.run([sys.executable, "-m", "zflock.tools.cli", "analyze", str(path), "--json"], capture_output=True, text=True, timeout=120, check=False)
+        feed.close()
+    rec = recording.open_recording(feed.path)
+    assert rec.truncated and "truncated" in rec.note and rec.end_offset <= feed.path.stat().st_size, rec.note
+    per_tick = collections.Counter(_odom_ticks(rec, "kill"))
+    last = max(per_tick)
+    holes = [t for t in range(last) if per_tick[t] != feed.scn.robots]  # the last tick may be cut mid-way
+    assert not holes and 0 < per_tick[last] <= feed.scn.robots, f"readable odometry up to tick {last} has incomplete ticks {holes[:10]}"
+    lost_s = (delivered - last) * feed.scn.timing.dt
+    assert 0 <= lost_s <= 0.5, f"SIGKILL after tick {delivered} (published at 1/{PACE} of real time): readable up to tick {last}, {lost_s:.2f} s lost"
+    # Not luck of the moment of the kill: every chunk of the file ends at most 0.5 s of simulated
+    # time after the one before (so a kill at any moment loses at most that).
+    ends = _chunk_end_times(feed.path)
+    gaps = np.diff(ends) * 1e-9
+    assert len(ends) >= 4 and gaps.max() <= 0.5, f"{len(ends)} chunks, simulated seconds between their ends {np.round(gaps, 3).tolist()}"
+    out = zflock("analyze", str(feed.path), "--json", timeout=120)
     assert out.returncode == 0, out.stderr
     doc = json.loads(out.stdout)
     assert doc["recording"]["truncated"] and doc["recording"]["note"] == rec.note, doc["recording"]
-    assert doc["ticks"] == len(ticks) and doc["max_abs_u"] == 0.1 and doc["max_abs_tau"] == 0.1, {k: doc[k] for k in ("ticks", "max_abs_u")}
-    text = subprocess.run([sys.executable, "-m", "zflock.tools.cli", "analyze", str(path)], capture_output=True, text=True, timeout=120, check=False)
+    assert doc["ticks"] == last + 1 and doc["max_abs_u"] == 0.1 and doc["max_abs_tau"] == 0.1, {k: doc[k] for k in ("ticks", "max_abs_u", "max_abs_tau")}
+    text = zflock("analyze", str(feed.path), timeout=120)
     assert text.returncode == 0 and "truncated" in text.stdout and "last complete chunk" in text.stdout, text.stdout
 
 
-def test_sigterm_leaves_a_complete_indexed_file(tmp_path):
-    path = tmp_path / "termed.mcap"
-    proc = _start_writer(path, "term")
+def test_sigterm_to_zflock_record_finishes_an_indexed_file_with_everything_delivered(tmp_path):
+    """SIGTERM: the recorder drains what it holds, writes summary and index, exits 130 (stopped
+    by a signal before the world said done). Mutants killed: no drain after the stop (ticks missing
+    at the end), close skipped on a signal (no summary), exit 0 on a signal."""
+    feed = _Feed(tmp_path, "term")
     try:
-        _wait_for_tick(proc, 100)
-        proc.send_signal(signal.SIGTERM)
-        rc = proc.wait(timeout=30)
+        feed.publish_until(100)
+        until(lambda: feed.drain_seen() == 100, 10, "the router delivering the last tick")
+        feed.recorder.send_signal(signal.SIGTERM)
+        rc = feed.recorder.wait(timeout=30)
+        delivered = feed.drain_seen()
     finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert rc == 0, proc.stderr.read()
-    with open(path, "rb") as f:
+        feed.close()
+    assert rc == 130, f"zflock record after SIGTERM: rc {rc}\n{feed.log.read_text()[-2000:]}"
+    with open(feed.path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
         assert summary is not None and summary.statistics.message_count > 0, "no summary"
         md = {m.name: m.metadata for m in reader.iter_metadata()}
         n_read = sum(1 for _ in reader.iter_messages())
-    assert n_read == summary.statistics.message_count, f"read {n_read} of {summary.statistics.message_count}"
-    assert int(md["zflock.summary"]["messages"]) == n_read, md["zflock.summary"]
-    rec = recording.open_recording(path)
+    assert n_read == summary.statistics.message_count == int(md["zflock.summary"]["messages"]), (n_read, md["zflock.summary"])
+    rec = recording.open_recording(feed.path)
     assert not rec.truncated and rec.note == "", rec.note
+    ticks = _odom_ticks(rec, "term")
+    assert ticks == sorted(t for t in range(delivered + 1) for _ in range(feed.scn.robots)), f"delivered up to {delivered}, recorded up to {max(ticks)}"
 
 
 def _small_recording(path: Path, chunk_bytes: int = 4096) -> int:
@@ -346,7 +391,10 @@ def test_corrupt_chunk_is_skipped_and_counted(tmp_path):
     path = tmp_path / "c.mcap"
     total = _small_recording(path)
     data = bytearray(path.read_bytes())
-    at = len(data) // 3
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    chunk = chunks[len(chunks) // 3]
+    at = chunk.chunk_start_offset + chunk.chunk_length // 2
     data[at : at + 16] = bytes(16)  # zero 16 bytes inside some chunk's compressed data
     path.write_bytes(bytes(data))
     rec = recording.open_recording(path)
@@ -382,7 +430,7 @@ def test_decoded_skips_and_counts_invalid_messages(tmp_path):
            b'{"type":"odom","run":"rec","tick":0,"t_ns":0,"id":99,"x":0,"y":0,"theta":0,"v":0,"w":0}',
            b'{"type":"odom","run":"rec","tick":0,"t_ns":0,"id":0,"x":1e999,"y":0,"theta":0,"v":0,"w":0}']
     for payload in bad:
-        rec.write_raw(odom, "Odometry", schema, payload, rec.info.epoch_ns)
+        rec.write_raw(odom, "zflock.Odometry", schema, payload, rec.info.epoch_ns)
     rec.close()
     opened = recording.open_recording(path)
     good = [m for t, m in opened.decoded([odom])]
@@ -401,12 +449,13 @@ def test_threads_write_concurrently_and_close_waits_for_them(tmp_path):
         for k in range(per_thread):
             rec.write(keys.odom(RUN, i), protocol.Odometry(run=RUN, tick=k, t_ns=k * 10_000_000, id=i, x=0.0, y=0.0, theta=0.0, v=0.0, w=0.0))
 
+    # Before the epoch: kept at 0 (first on its channel, so not logged later as a late message).
+    rec.write(keys.odom(RUN, 0), protocol.Odometry(run=RUN, tick=0, t_ns=-(2**62), id=0, x=0.0, y=0.0, theta=0.0, v=0.0, w=0.0))
     threads = [threading.Thread(target=writer, args=(i,)) for i in range(4)]
     for t in threads:
         t.start()
     for t in threads:
         t.join(timeout=60)
-    rec.write(keys.odom(RUN, 0), protocol.Odometry(run=RUN, tick=0, t_ns=-(2**62), id=0, x=0.0, y=0.0, theta=0.0, v=0.0, w=0.0))  # before the epoch: kept at 0
     rec.close()
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()

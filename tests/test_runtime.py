@@ -10,11 +10,11 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -22,34 +22,40 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
+from helpers import (
+    CLI,
+    alive,
+    children_of,
+    client_conf,
+    cmdline,
+    nice_of,
+    paper,
+    processes_mentioning,
+    stop_all,
+    until,
+    with_runtime,
+    write_scenario,
+)
 
 from zflock import keys, protocol
+from zflock.agent.inbox import RealtimeInbox
+from zflock.agent.node import Robot
 from zflock.config import (
     ExplicitLayout,
+    LawParams,
     RobotStart,
     Scenario,
-    Timing,
     load_scenario,
-    to_toml,
 )
+from zflock.layouts import initial_state
+from zflock.nodes import spec
+from zflock.nodes.runner import Drops, Node, StopSignals
 from zflock.recording import open_recording
 from zflock.tools.analyze import analyze
 from zflock.tools.launcher import ROBOT_NICE
 from zflock.world.sim import simulate
 
-CLI = [sys.executable, "-m", "zflock.tools.cli"]
-
-
-# --------------------------------------------------------------------------- helpers (test_faults uses them too)
-
-
-def write_scenario(path: Path, scn: Scenario, duration: float | None = None, **runtime) -> Path:
-    if duration is not None:
-        scn = msgspec.structs.replace(scn, timing=Timing(dt=scn.timing.dt, duration=duration))
-    if runtime:
-        scn = msgspec.structs.replace(scn, runtime=msgspec.structs.replace(scn.runtime, **runtime))
-    path.write_text(to_toml(scn))
-    return path
+# --------------------------------------------------------------------------- run helpers (test_faults uses them too)
 
 
 def zflock_run(scenario: str | Path, out: Path, *extra: str, timeout_s: float = 300) -> tuple[dict, Path]:
@@ -90,9 +96,15 @@ def messages(mcap: Path, leaf_key: str) -> list:
     return [m for _t, m in rec.decoded([keys.channel(leaf_key.replace("RUN", rec.info.run))])]
 
 
-def goals_failed(g: dict) -> list[str]:
-    """The flocking goals a run's JSON does not meet."""
+def goals_failed(g: dict, params: LawParams | None = None) -> list[str]:
+    """The flocking goals a run's JSON does not meet; the command bounds are the paper's, derived
+    in tests/helpers/paper.py for ``params`` (default: the paper's), not the ones the run reports."""
     bad = []
+    p = params or LawParams()
+    obstacles = 0 if g["obstacle_clearance"] is None else 1  # the studies have at most one obstacle
+    bound_u, bound_tau = paper.flock_bounds(g["robots"], obstacles, 0.0, p)
+    if not (g["bound_u"] == pytest.approx(bound_u, rel=1e-9) and g["bound_tau"] >= bound_tau * (1 - 1e-12)):
+        bad.append(f"bounds {g['bound_u']}, {g['bound_tau']} are not the paper's {bound_u}, {bound_tau}")
     if g["t_heading_s"] is None:
         bad.append("heading never converged")
     if g["t_speed_s"] is None:
@@ -101,61 +113,18 @@ def goals_failed(g: dict) -> list[str]:
         bad.append(f"{g['collisions']} ticks with a collision (d_min {g['d_min']:.3f})")
     if not g["connected"]:
         bad.append("graph not connected")
-    if g["max_abs_u"] > g["bound_u"] or g["max_abs_tau"] > g["bound_tau"]:
+    if g["max_abs_u"] > bound_u or g["max_abs_tau"] > g["bound_tau"]:
         bad.append("a command above its bound")
     if g["obstacle_clearance"] is not None and g["obstacle_contacts"]:
         bad.append("obstacle contact")
     return bad
 
 
-def children_of(pid: int) -> list[int]:
-    """Direct children of ``pid`` from /proc (no psutil)."""
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                stat = (d / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                out.append(int(d.name))
-    return out
-
-
-def cmdline(pid: int) -> list[str]:
-    try:
-        return (Path("/proc") / str(pid) / "cmdline").read_bytes().decode().split("\0")
-    except OSError:
-        return []
-
-
-def nice_of(pid: int) -> int:
-    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])
-
-
-def alive(pid: int) -> bool:
-    """Running (a zombie is dead: it only waits for its parent to reap it)."""
-    try:
-        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
-def processes_mentioning(text: str) -> list[int]:
-    return [int(d.name) for d in Path("/proc").iterdir() if d.name.isdigit() and text in " ".join(cmdline(int(d.name))) and alive(int(d.name))]
-
-
-def until(cond, timeout_s: float, what: str, step=None):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        v = cond()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s: {what}")
-        if step:
-            step()
-        time.sleep(0.02)
+def name_of(pid: int) -> str:
+    """A zflock node process by its subcommand ("world", "router", ...); a robot as "agent <id>"."""
+    argv = cmdline(pid)
+    sub = argv[3] if len(argv) > 3 else ""
+    return f"agent {argv[argv.index('--id') + 1]}" if sub == "agent" and "--id" in argv else sub
 
 
 # --------------------------------------------------------------------------- lockstep = sim
@@ -213,10 +182,7 @@ def test_a_robot_joins_from_another_machine_with_no_scenario_file(tmp_path):
         assert launcher.returncode == 0, f"zflock run --local-robots 14: rc {launcher.returncode}\n{err_path.read_text()[-3000:]}"
         assert robot.wait(timeout=30) == 0, f"robot 14: rc {robot.returncode}\n{(tmp_path / 'robot14.log').read_text()[-2000:]}"
     finally:
-        for p in (launcher, robot):
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.wait()
+        stop_all(launcher, robot)
     assert not any(elsewhere.iterdir()), f"the remote robot left files: {list(elsewhere.iterdir())}"
     assert json.loads(stdout)["robots"] == 15
     check_equals_sim(load_scenario(path), [next(out.iterdir())], "paper-free 2 s, robot 14 joined remotely")
@@ -310,17 +276,20 @@ def test_killed_robot_is_noticed_the_rest_go_on_it_rejoins_and_ctrl_c_cleans_up(
     restarted = None
     try:
         world = until(lambda: next((p for p in children_of(launcher.pid) if "world" in cmdline(p)), None), 60, "the world process")
+        until(lambda: sum(name_of(p).startswith("agent") for p in children_of(launcher.pid)) == 6, 60, "six robot processes")
         argv = cmdline(world)
         run_id, endpoint = argv[argv.index("--run") + 1], argv[argv.index("-e") + 1]
         kids = children_of(launcher.pid)
-        nices = {" ".join(cmdline(p)[3:]): nice_of(p) for p in kids}  # the whole command line: one entry per robot
+        # One entry per process, keyed by its subcommand and, for a robot, its id (the old key,
+        # cmdline[3:5] = "agent --run", was the same for every robot: one robot's niceness was
+        # checked). Mutant killed: launcher starting only robot 0 at ROBOT_NICE.
+        nices = {name_of(p): nice_of(p) for p in kids}
+        want = {"router", "record", "world", *(f"agent {i}" for i in range(6))}
+        assert set(nices) == want, f"children of the launcher: {sorted(nices)}, expected {sorted(want)}"
         assert all((v == ROBOT_NICE) == k.startswith("agent") for k, v in nices.items()), f"niceness by process: {nices}"
-        victim = next(p for p in kids if "agent" in cmdline(p) and cmdline(p)[cmdline(p).index("--id") + 1] == "2")
-        conf = zenoh.Config()
-        for k, v in (("mode", '"client"'), ("connect/endpoints", f'["{endpoint}"]'), ("scouting/multicast/enabled", "false")):
-            conf.insert_json5(k, v)
+        victim = next(p for p in kids if name_of(p) == "agent 2")
         dec = protocol.decoder()
-        with zenoh.open(conf) as s:
+        with zenoh.open(client_conf(endpoint)) as s:
             sub = s.declare_subscriber(keys.status(run_id), zenoh.handlers.FifoChannel(100000))
             statuses: list[protocol.WorldStatus] = []
 
@@ -365,10 +334,7 @@ def test_killed_robot_is_noticed_the_rest_go_on_it_rejoins_and_ctrl_c_cleans_up(
         dead_for = back.tick - death.tick
         assert missing >= hole >= 0.9 * dead_for, f"commands_missing {missing}, robot 2's longest gap {hole}, dead from status tick {death.tick} to {back.tick}"
     finally:
-        for p in (launcher, restarted):
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.wait()
+        stop_all(launcher, restarted)
 
 
 @pytest.mark.parametrize(
@@ -388,3 +354,245 @@ def test_zflock_run_bad_arguments_exit_2(tmp_path, argv, message):
     assert r.returncode == 2, f"zflock run {argv}: rc={r.returncode} stderr={r.stderr}"
     assert message in r.stderr, f"zflock run {argv}: {r.stderr}"
     assert not any(tmp_path.iterdir()), f"zflock run {argv} left {list(tmp_path.iterdir())}"
+
+
+# --------------------------------------------------------------------------- what a robot holds, counts and logs (real sessions, this process)
+
+
+def _standalone_session() -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
+def _state_msg(i: int, tick: int, t_s: float) -> protocol.RobotState:
+    return protocol.RobotState(run="rt", tick=tick, t_ns=round(t_s * 1e9), id=i, x=0.0, y=0.0, theta=0.0, v=0.0, w=0.0)
+
+
+def test_realtime_inbox_forgets_states_older_than_stale_after():
+    """A robot's realtime inbox keeps the newest state per neighbour while it is at most
+    ``runtime.stale_after`` of simulated time old (the Robot builds it from the scenario). Mutants
+    killed: > stale -> >= stale, undelivered (radio-dropped) states kept, stale_after not converted to ns."""
+    log = logging.getLogger("test-inbox")
+    drops = Drops(log)
+    scn = with_runtime(load_scenario("paper-free", robots=6), mode="realtime", stale_after=0.5)
+    with _standalone_session() as s:
+        robot = Robot(s, scn, 0, "rt", Node("robot0", log, StopSignals(()), drops), spec.start_of(initial_state(scn), 0))
+        robot.close()
+    inbox = robot.inbox  # the one the Robot built from the scenario
+    assert isinstance(inbox, RealtimeInbox) and inbox.stale_ns == 500_000_000, inbox
+    inbox.t_ns = round(1.0e9)
+    inbox.add(_state_msg(1, 55, 0.55), True)
+    inbox.add(_state_msg(1, 60, 0.6), True)  # a newer tick replaces the older
+    inbox.add(_state_msg(2, 40, 0.4), True)
+    inbox.add(_state_msg(3, 50, 0.5), True)  # exactly stale_after old: still young enough
+    inbox.add(_state_msg(4, 90, 0.9), False)  # dropped by the radio: never held
+    inbox.add(_state_msg(5, 200, 2.0), True)  # 1 s ahead of our clock: refused and counted
+    got = {s.id: s.tick for s in inbox.take(round(1.0e9))}
+    assert got == {1: 60, 3: 50}, f"at t = 1.0 s with stale_after 0.5 s: {got}"
+    assert drops.counters.get("state_future") == 1, drops.counters
+    assert {s.id for s in inbox.take(round(1.1e9))} == {1}, "at t = 1.1 s robot 3's state is 0.6 s old, robot 1's 0.5 s"
+
+
+def test_realtime_robot_counts_every_missed_control_period():
+    """run_realtime on a real session and clock, control_hz 10 (100 ms periods): 4 steps that take
+    250 ms each miss 2 periods each (finished 150 ms after the next release: that one and the one
+    after), 4 quick steps miss none; every step is counted. Mutants killed: misses not counted, one
+    per late step instead of the periods lost, the skipped periods stepped anyway."""
+    log = logging.getLogger("test-deadlines")
+    scn = with_runtime(load_scenario("paper-free", robots=2), mode="realtime", control_hz=10.0)
+    node = Node("robot0", log, StopSignals(()), Drops(log))
+    with _standalone_session() as s:
+        robot = Robot(s, scn, 0, "rt", node, spec.start_of(initial_state(scn), 0))
+        try:
+            steps: list[float] = []
+
+            def step(odom, seq):  # the robot's work, made slow on purpose for the first four
+                steps.append(time.monotonic())
+                robot.counters["control_steps"] += 1
+                if len(steps) <= 4:
+                    time.sleep(0.25)
+                if len(steps) == 8:
+                    node.stop.requested = True  # as SIGTERM would: the loop ends after this step
+
+            robot.realtime_step = step
+            od = protocol.Odometry(run="rt", tick=0, t_ns=0, id=0, x=0.0, y=0.0, theta=0.0, v=0.0, w=0.0)
+            s.put(keys.odom("rt", 0), protocol.encode(od))
+            robot.run_realtime(node.stop)
+        finally:
+            robot.close()
+    misses = robot.counters["deadline_misses"]
+    assert robot.counters["control_steps"] == 8 and 8 <= misses <= 10, f"8 steps, 4 of 250 ms at 100 ms periods: {robot.counters}"
+    gaps = np.diff(steps)
+    assert np.all(gaps[4:] < 0.19), f"after the slow steps the loop is back on its period: gaps {np.round(gaps, 3).tolist()}"
+
+
+def test_drop_log_is_rate_limited_per_reason_and_every_drop_counted(caplog):
+    """Drops logs the first of each reason at once and then at most once per interval, with the
+    running count; every drop is counted; a callback's exception is counted, not raised. Mutants
+    killed: the interval per node instead of per reason, the count of the last call logged instead
+    of the total, guard re-raising."""
+    log = logging.getLogger("test-drops")
+    d = Drops(log, interval_s=0.3)
+    with caplog.at_level(logging.WARNING, logger="test-drops"):
+        t0 = time.monotonic()
+        for i in range(50):
+            d.count("state_malformed", f"#{i}")
+        d.count("cmd_bad_id", "robot 99", n=3)
+        assert [r.getMessage() for r in caplog.records] == ["dropped (state_malformed, 1 so far): #0", "dropped (cmd_bad_id, 3 so far): robot 99"]
+        until(lambda: time.monotonic() - t0 >= 0.3, 5, "the log interval to pass")
+        d.count("state_malformed", "later")
+        d.count("state_malformed", "too soon")
+        d.guard(lambda sample: 1 / 0, "odom")("sample")
+    msgs = [r.getMessage() for r in caplog.records]
+    assert msgs[2:] == ["dropped (state_malformed, 51 so far): later", "dropped (callback_error_odom, 1 so far): ZeroDivisionError('division by zero')"], msgs
+    assert d.counters == {"state_malformed": 52, "cmd_bad_id": 3, "callback_error_odom": 1}, d.counters
+
+
+# --------------------------------------------------------------------------- zflock run: re-subscription, time_scale, failures, SIGTERM
+
+
+def test_robots_resubscribe_as_they_move_and_keep_their_neighbours(tmp_path):
+    """Two robots 5 m apart driving along x at 2 m/s for 3 s with cells of 2 m and a 0.5 m margin:
+    after ~3.5 m robot 1 is outside the disc (R + margin = 8.5 m) around where robot 0 first
+    subscribed, so only re-subscribing (every margin/2 = 0.25 m) keeps the pair together. Lockstep
+    must still equal zflock sim. Mutants killed: no re-subscription, re-subscribing around the old
+    position, the old cells undeclared before the new ones are declared (a gap drops a state)."""
+    starts = [RobotStart(x=0.0, y=0.0, theta=0.0, v=2.0), RobotStart(x=5.0, y=0.0, theta=0.0, v=2.0)]
+    scn = msgspec.structs.replace(load_scenario("paper-free"), init=ExplicitLayout(robot=starts), name="movers")
+    scn = with_runtime(msgspec.structs.replace(scn, params=msgspec.structs.replace(scn.params, theta_r=0.0)), cell_size=2.0, subscribe_margin=0.5)
+    path = write_scenario(tmp_path / "movers.toml", scn, duration=3.0)
+    g, run = zflock_run(path, tmp_path / "out")
+    final = trajectory(run / "run.mcap")[-1]
+    assert final[0, 0] > 5.0 and final[1, 0] > 10.0, f"the robots should have moved > 5 m: {final[:, :2]}"
+    resubs = {n: c["resubscriptions"] for n, c in g["health"].items() if n.startswith("robot")}
+    assert all(v >= 20 for v in resubs.values()), f"~6 m at one re-subscription per 0.25 m: {resubs}"
+    ticks = load_scenario(path).ticks
+    rx = messages(run / "run.mcap", keys.rx("RUN", 0))
+    got = {i: sorted(t for m in rx if m.id == i for t in m.sender_ticks) for i in (0, 1)}
+    # every state of ticks 0..K-2 (the last may arrive too), each once: nothing lost while cells changed
+    missing = {i: sorted(set(range(ticks - 1)) - set(v))[:5] for i, v in got.items()}
+    assert not any(missing.values()) and all(len(v) == len(set(v)) for v in got.values()), (
+        f"states received per robot {({i: len(v) for i, v in got.items()})}, missing {missing}")
+    cmds = messages(run / "run.mcap", keys.cmd("RUN", 0))
+    alone = [(c.id, c.tick) for c in cmds if c.tick >= 1 and c.neighbours != [1 - c.id]]
+    assert not alone, f"(robot, tick) that commanded without the other robot: {alone[:10]}"
+    check_equals_sim(load_scenario(path), [run], "two movers, 3 s")
+
+
+def test_realtime_time_scale_paces_world_and_robots(tmp_path):
+    """time_scale 0.5: the world's simulated clock runs at half the wall clock (its status messages'
+    wall_ns against t_ns) and each robot still commands control_hz times per simulated second.
+    Mutants killed: the world's period without time_scale, the robots' period without it."""
+    path = write_scenario(tmp_path / "slow.toml", load_scenario("paper-free", robots=3), duration=2.0, mode="realtime", time_scale=0.5)
+    g, run = zflock_run(path, tmp_path / "out")
+    mcap = run / "run.mcap"
+    status = [m for m in messages(mcap, keys.status("RUN")) if m.t_ns > 0]
+    assert len(status) >= 3 and status[-1].state == "done", [(m.state, m.t_ns) for m in status]
+    (t0, w0), (t1, w1) = (status[0].t_ns, status[0].wall_ns), (status[-1].t_ns, status[-1].wall_ns)
+    wall_per_sim = (w1 - w0) / (t1 - t0)
+    assert 1.7 <= wall_per_sim <= 3.0, f"time_scale 0.5: {wall_per_sim:.2f} wall s per simulated s (expected 2)"
+    cmds = [m for m in messages(mcap, keys.cmd("RUN", 0)) if t0 <= m.t_ns <= t1]
+    per_sim_s = np.bincount([c.id for c in cmds], minlength=3) / ((t1 - t0) * 1e-9)
+    hz = load_scenario(path).runtime.control_hz
+    assert np.all((0.6 * hz <= per_sim_s) & (per_sim_s <= 1.4 * hz)), f"commands per simulated second {per_sim_s.round(1).tolist()}, control_hz {hz:g}"
+
+
+def _launch(tmp_path: Path, *argv: str) -> tuple[subprocess.Popen, Path]:
+    err = tmp_path / "launcher.err"
+    proc = subprocess.Popen([*CLI, "run", *argv, "--out", str(tmp_path / "out")], stdout=subprocess.PIPE, stderr=open(err, "wb"))
+    return proc, err
+
+
+def _running_world(launcher: subprocess.Popen, past_tick: int) -> tuple[str, str]:
+    """(run id, endpoint) once the launcher's world has run past ``past_tick``."""
+    world = until(lambda: next((p for p in children_of(launcher.pid) if name_of(p) == "world"), None), 60, "the world process")
+    argv = cmdline(world)
+    run_id, endpoint = argv[argv.index("--run") + 1], argv[argv.index("-e") + 1]
+    with zenoh.open(client_conf(endpoint)) as s:
+        sub = s.declare_subscriber(keys.status(run_id), zenoh.handlers.FifoChannel(10000))
+        dec = protocol.decoder()
+
+        def past() -> bool:
+            while (x := sub.try_recv()) is not None:
+                if dec.decode(x.payload.to_bytes()).tick > past_tick:
+                    return True
+            return False
+
+        until(past, 90, f"the run past tick {past_tick}")
+    return run_id, endpoint
+
+
+def test_zflock_run_exits_1_when_a_node_it_needs_dies(tmp_path):
+    """The recorder SIGKILLed mid-run: ``zflock run`` stops the run, says which node died, keeps
+    the (truncated) recording and exits 1, leaving no process behind. Mutants killed: exit 0 on a
+    failure, the failure not reported, a run that waits on for the dead recorder."""
+    launcher, err = _launch(tmp_path, "paper-free", "--robots", "3", "--duration", "1000")
+    try:
+        run_id, _ = _running_world(launcher, 50)
+        recorder = next(p for p in children_of(launcher.pid) if name_of(p) == "record")
+        os.kill(recorder, signal.SIGKILL)
+        rc = launcher.wait(timeout=90)
+    finally:
+        stop_all(launcher)
+    text = err.read_text()
+    assert rc == 1, f"zflock run after its recorder died: rc {rc}\n{text[-2000:]}"
+    assert "zflock run: error: recorder exited with -9 before the world finished" in text, text[-2000:]
+    left = processes_mentioning(run_id)
+    assert not left, f"processes left: {[(p, cmdline(p)) for p in left]}"
+    assert open_recording(next((tmp_path / "out").iterdir()) / "run.mcap").truncated, "the recorder was killed: its file has no summary"
+
+
+def test_sigterm_to_zflock_run_stops_everything_and_finishes_the_recording(tmp_path):
+    """SIGTERM to the launcher (as systemd or docker stop sends): the world is told first and says
+    'aborted', every node exits, the recording is finished (summary and index), exit status 130.
+    Mutants killed: SIGTERM not handled (the launcher dies, children left), the recorder killed
+    before it finished, exit status 0."""
+    launcher, err = _launch(tmp_path, "paper-free", "--robots", "3", "--duration", "1000")
+    try:
+        run_id, _ = _running_world(launcher, 50)
+        pids = [*children_of(launcher.pid), launcher.pid]
+        launcher.send_signal(signal.SIGTERM)
+        rc = launcher.wait(timeout=90)
+    finally:
+        stop_all(launcher)
+    assert rc == 130, f"zflock run after SIGTERM: rc {rc}\n{err.read_text()[-2000:]}"
+    left = [p for p in pids if alive(p)] + processes_mentioning(run_id)
+    assert not left, f"processes left after SIGTERM: {[(p, cmdline(p)) for p in left]}"
+    mcap = next((tmp_path / "out").iterdir()) / "run.mcap"
+    rec = open_recording(mcap)
+    assert not rec.truncated, rec.note
+    last = messages(mcap, keys.status("RUN"))[-1]
+    assert last.state == "aborted" and last.tick > 50, last
+
+
+def test_zflock_run_warns_about_a_start_outside_the_theorem(tmp_path):
+    """README: 'a start outside the basin where the guarantees hold is a warning, not silence' --
+    for zflock run too, not only zflock sim. (Written as a strict xfail while zflock run started
+    silently; the launcher has warned since.) Mutant killed: the warnings not printed."""
+    starts = [RobotStart(x=0.0, y=0.0), RobotStart(x=40.0, y=0.0)]
+    scn = msgspec.structs.replace(load_scenario("paper-free"), init=ExplicitLayout(robot=starts), name="apart")
+    path = write_scenario(tmp_path / "apart.toml", scn, duration=0.1)
+    r = subprocess.run([*CLI, "run", str(path), "--out", str(tmp_path / "out"), "--json"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads(r.stdout)["precondition"]["ok"] is False, "the run's own analysis knows"
+    assert "G(0) is not connected" in r.stderr, f"no warning at the start of the run: {r.stderr[-2000:]}"
+
+
+@pytest.mark.slow
+def test_bench_runtime_prints_its_table_in_a_tiny_mode(tmp_path, capsys, monkeypatch):
+    """python -m zflock.tools.bench.runtime --parts realtime with 3 robots for 1 s: its rows, and
+    the deadline accounting of the robots' health (steps + missed = the periods they ran)."""
+    from zflock.tools.bench import runtime as bench
+
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    assert bench.main(["--parts", "realtime", "--realtime-robots", "3", "--realtime-duration", "1"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("zflock runtime benchmark (") and all(line.startswith("  ") for line in lines[1:]), lines
+    names = [re.split(r"\s{2,}", line.strip())[0] for line in lines[1:]]
+    assert names[0] == "realtime random, 3 robots at 50 Hz" and "CPU, all processes" in names and "commands missing from the recording" in names, names
+    steps, missed = re.search(r"(\d+) control steps, (\d+) missed", lines[1]).groups()
+    assert int(steps) >= 0.5 * 3 * 50 * 1.0, f"3 robots at 50 Hz for 1 s: {lines[1]}"
+    pct = float(re.search(r"([\d.]+) % deadlines met", lines[1]).group(1))
+    assert pct == pytest.approx(100 * int(steps) / (int(steps) + int(missed)), abs=0.01), lines[1]

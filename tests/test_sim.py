@@ -4,23 +4,21 @@ its recording, and the ``zflock sim`` command."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from collections import defaultdict
+import math
 from pathlib import Path
 
 import msgspec
 import numpy as np
 import pytest
+from helpers import by_tick, lasting, paper, read_recording, record_sim, zflock
 from mcap.reader import make_reader
 
-from zflock import protocol
-from zflock.config import load_scenario, parse_scenario
+from zflock.agent import control
+from zflock.config import load_scenario, parse_scenario, to_toml
 from zflock.errors import ScenarioError
 from zflock.layouts import State, initial_state
-from zflock.recording import Recorder, RunInfo
 from zflock.world import sim
-from zflock.world.goals import GoalTracker, check_precondition
+from zflock.world.goals import GoalTracker, check_precondition, goals_table
 
 # A small flock that exercises everything the model has: two obstacles sensed for hundreds of
 # ticks, a leader, a rotating reference, and fast robots with a tight u limit, so that edges
@@ -63,36 +61,9 @@ REQUIRED_JSON_KEYS = {
 }
 
 
-def read_recording(path: Path) -> dict[str, list[protocol.Message]]:
-    """Every message of every channel, decoded, with the plain mcap reader (channel -> messages in order)."""
-    dec = protocol.decoder()
-    out: dict[str, list] = defaultdict(list)
-    with open(path, "rb") as f:
-        for _schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
-            leaf = channel.topic.split("/", 2)[2]  # drop zflock/<run>/
-            if leaf.startswith("viz/"):
-                continue
-            out[leaf].append(dec.decode(message.data))
-    return out
-
-
 def record(scn, tmp_path: Path, run: str = "t", **kw) -> tuple[sim.SimResult, Path]:
     path = tmp_path / f"{run}.mcap"
-    with Recorder(path, RunInfo.for_scenario(scn, run, "sim")) as rec:
-        res = sim.simulate(scn, recorder=rec, run=run, **kw)
-    return res, path
-
-
-def lasting(scn, seconds: float, **timing):
-    """``scn`` with another duration (and optionally dt)."""
-    return msgspec.structs.replace(scn, timing=msgspec.structs.replace(scn.timing, duration=seconds, **timing))
-
-
-def by_tick(msgs):
-    table: dict[int, dict[int, protocol.Message]] = defaultdict(dict)
-    for m in msgs:
-        table[m.tick][m.id] = m
-    return table
+    return record_sim(scn, path, run=run, **kw), path
 
 
 # --------------------------------------------------------------------------- the information model
@@ -120,6 +91,15 @@ def test_equals_a_per_robot_brain_loop(brain_reference, tmp_path):
     removed = sum(len(a - b) for t0, t1 in zip(sets[1:], sets[2:]) for a, b in zip(t0, t1))
     assert sensed > 100 and added > 0 and removed > 0, f"coverage: agents {sensed}, edges added {added}, removed {removed}"
     assert res.goals.clips_u > 0 and res.goals.clips_tau > 0, "the limits should clip in this scenario"
+    # Every command within the paper's bound for its own neighbours and agents (the run-wide
+    # bound_u assumes N - 1 neighbours and is never approached: this one is).
+    p = scn.params
+    n_edges = np.array([[len(cmds[k][i].neighbours) + len(cmds[k][i].obstacles) for i in range(scn.robots)] for k in range(scn.ticks)])
+    leader_free = np.array([[i == scn.leader.id and not cmds[k][i].obstacles for i in range(scn.robots)] for k in range(scn.ticks)])
+    bound_u = np.where(leader_free, np.maximum(paper.speed_bound(n_edges, p), p.M1), paper.speed_bound(n_edges, p))
+    used = np.abs(u) / np.maximum(bound_u, 1e-300)
+    assert used.max() <= 1 + 1e-12, f"u beyond the paper's per-robot bound at (tick, robot) {np.unravel_index(used.argmax(), used.shape)}: {used.max()}"
+    assert used.max() > 0.3, f"the scenario should come near the per-robot u bound: at most {used.max():.3f} of it"
 
 
 def test_first_tick_has_no_edges_and_rule_one_starts_the_graph():
@@ -129,9 +109,14 @@ def test_first_tick_has_no_edges_and_rule_one_starts_the_graph():
     src, dst, _, _ = graphs.step(st0, None)
     assert src.size == 0 and not graphs.started.any(), "at k = 0 nobody has heard from anybody"
     src, dst, _, _ = graphs.step(st0, st0)
-    d = np.hypot(st0.x[src] - st0.x[dst], st0.y[src] - st0.y[dst])
     p = scn.params
-    assert np.all((d > p.eps1) & (d < p.R - p.eps2)), "tick 1 uses rule 1"
+    # Rule 1 exactly: the edges are every ordered pair with eps1 < r < R - eps2, no fewer, no more.
+    # (``np.all`` over the edges alone passed a mutant that made no edges at all.)
+    i, j = np.nonzero(~np.eye(scn.robots, dtype=bool))
+    r = np.hypot(st0.x[i] - st0.x[j], st0.y[i] - st0.y[j])
+    rule1 = {(a, b) for a, b, d in zip(i.tolist(), j.tolist(), r) if p.eps1 < d < p.R - p.eps2}
+    got = set(zip(src.tolist(), dst.tolist()))
+    assert len(rule1) > scn.robots and got == rule1, f"paper-free seed 1 tick 1: edges {sorted(got)[:10]}..., rule 1 gives {sorted(rule1)[:10]}..."
     assert graphs.started.all()
     assert np.all(np.diff(src * scn.robots + dst) > 0), "edges sorted by (owner, neighbour id)"
 
@@ -207,23 +192,64 @@ def assert_goals(g, scn, label):
     assert g.precondition_ok, f"{label}: precondition"
     assert g.collisions == 0 and g.d_min > p.r0, f"{label}: d_min {g.d_min} (r0 {p.r0})"
     assert g.connected, f"{label}: graph disconnected"
-    assert g.max_abs_u <= g.bound_u and g.max_abs_tau <= g.bound_tau, f"{label}: commands beyond the bounds {g}"
+    # The bounds as the paper derives them (tests/helpers/paper.py), not as the code computes them.
+    want_u, want_tau = paper.flock_bounds(g.robots, len(scn.obstacles), 0.0, p)
+    assert g.bound_u == pytest.approx(want_u, rel=1e-9) and g.bound_tau >= want_tau * (1 - 1e-12), (
+        f"{label}: bounds {g.bound_u}, {g.bound_tau} vs the paper's {want_u}, {want_tau}")
+    assert g.max_abs_u <= want_u and g.max_abs_tau <= g.bound_tau, f"{label}: commands beyond the bounds {g}"
     assert g.t_heading_s is not None and g.t_heading_s < 0.9 * end, f"{label}: headings not converged ({g.t_heading_s})"
     assert g.t_speed_s is not None and g.t_speed_s < 0.9 * end, f"{label}: speeds not converged ({g.t_speed_s})"
     if scn.obstacles:
         assert g.obstacle_contacts == 0 and g.obstacle_clearance > 0, f"{label}: obstacle clearance {g.obstacle_clearance}"
 
 
+GOLDEN_FREE = (13.37, 10.71, 2.66)  # paper-free seed 1: t_heading_s, t_speed_s, d_min to 2 places
+GOLDEN_OBSTACLE = (99.6, 121.5, 2.60, 0.28)  # paper-obstacle seed 1: the same to 1 place, and obstacle clearance
+
+
+def reference_goals(scn, brain_reference) -> tuple:
+    """The golden numbers from the per-robot reference loop (tests/conftest.py: one Brain per robot,
+    world loop in plain Python), by the definitions of world/goals.py's docstring computed here:
+    the first time after the last tick violating a tolerance, and the minimum pairwise distance."""
+    ref = brain_reference(scn, scn.ticks)
+    p, dt = scn.params, scn.timing.dt
+    t = np.arange(scn.ticks) * dt
+    dev = np.angle(np.exp(1j * (ref.states[..., 2] - (p.theta_r + p.theta_r_rate * t)[:, None])))
+    bad_heading = np.flatnonzero(np.any(np.abs(dev) >= 0.01, axis=1))
+    v = ref.states[..., 3]
+    bad_speed = np.flatnonzero(v.max(axis=1) - v.min(axis=1) >= 0.01)
+    q = ref.states[..., :2]
+    gaps = np.hypot(*(q[:, :, None, :] - q[:, None, :, :]).transpose(3, 0, 1, 2)) + np.eye(scn.robots) * 1e9
+    out = (round((bad_heading[-1] + 1) * dt, 9), round((bad_speed[-1] + 1) * dt, 9), float(gaps.min()))
+    if scn.obstacles:
+        o = scn.obstacles[0]
+        out += (float((np.hypot(q[..., 0] - o.x, q[..., 1] - o.y) - o.radius).min()),)
+    return out
+
+
+def test_paper_free_golden_numbers_come_from_the_reference_loop(brain_reference):
+    """Where GOLDEN_FREE comes from: the independent reference loop gives it (paper-obstacle: slow suite)."""
+    t_h, t_s, d_min = reference_goals(load_scenario("paper-free", seed=1), brain_reference)
+    assert (t_h, t_s, round(d_min, 2)) == GOLDEN_FREE, f"reference loop, paper-free seed 1: {(t_h, t_s, d_min)}"
+
+
+@pytest.mark.slow
+def test_paper_obstacle_golden_numbers_come_from_the_reference_loop(brain_reference):
+    t_h, t_s, d_min, clear = reference_goals(load_scenario("paper-obstacle", seed=1), brain_reference)
+    got = (round(t_h, 1), round(t_s, 1), round(d_min, 2), round(clear, 2))
+    assert got == GOLDEN_OBSTACLE, f"reference loop, paper-obstacle seed 1: {(t_h, t_s, d_min, clear)}"
+
+
 def test_paper_studies_seed_1_reach_every_goal():
-    """Seed 1 against the independent per-robot reference loop's numbers (see the task notes)."""
+    """Seed 1 gives the golden numbers, which the per-robot reference loop gives too (tests above)."""
     free = load_scenario("paper-free", seed=1)
     g = sim.simulate(free).goals
     assert_goals(g, free, "paper-free seed 1")
-    assert (g.t_heading_s, g.t_speed_s, round(g.d_min, 2)) == (13.37, 10.71, 2.66), f"paper-free seed 1: {g}"
+    assert (g.t_heading_s, g.t_speed_s, round(g.d_min, 2)) == GOLDEN_FREE, f"paper-free seed 1: {g}"
     obst = load_scenario("paper-obstacle", seed=1)
     g = sim.simulate(obst).goals
     assert_goals(g, obst, "paper-obstacle seed 1")
-    assert (round(g.t_heading_s, 1), round(g.t_speed_s, 1), round(g.d_min, 2), round(g.obstacle_clearance, 2)) == (99.6, 121.5, 2.60, 0.28), f"{g}"
+    assert (round(g.t_heading_s, 1), round(g.t_speed_s, 1), round(g.d_min, 2), round(g.obstacle_clearance, 2)) == GOLDEN_OBSTACLE, f"{g}"
 
 
 @pytest.mark.slow
@@ -250,7 +276,7 @@ def test_ten_thousand_robots_run():
     scn = lasting(scn, 0.2)
     res = sim.simulate(scn)
     assert res.goals.robots == 10_000 and res.goals.ticks == 20 and res.goals.collisions == 0
-    assert res.goals.max_abs_u <= res.goals.bound_u
+    assert res.goals.max_abs_u <= paper.flock_bounds(10_000, 0, 0.0, scn.params)[0], res.goals
 
 
 # --------------------------------------------------------------------------- recording
@@ -299,10 +325,6 @@ def test_recording_has_every_channel_ticks_times_robots(tmp_path):
 # --------------------------------------------------------------------------- the command
 
 
-def zflock(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "zflock.tools.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=120)
-
-
 def test_cli_json_has_every_goal_key(tmp_path):
     p = zflock("sim", "paper-obstacle", "--seed", "2", "--duration", "2", "--json", "--no-record", cwd=tmp_path)
     assert p.returncode == 0, p.stderr
@@ -349,3 +371,271 @@ def test_cli_bad_arguments_exit_2_with_a_message(args, needle, tmp_path):
     p = zflock("sim", *args, cwd=tmp_path)
     assert p.returncode == 2, f"{args}: rc {p.returncode}"
     assert needle in p.stderr and "Traceback" not in p.stderr, f"{args}: stderr {p.stderr!r}"
+
+
+# --------------------------------------------------------------------------- the goal tracker, tick by tick
+#
+# The tracker's numbers are compared with the simulator's elsewhere, but both come from the same
+# GoalTracker: a wrong definition would pass there. These feed it hand-made ticks whose goals are
+# known by construction (each test names the mutants of world/goals.py it kills).
+
+TRACK_TOML = """
+name = "tracker"
+seed = 1
+[params]
+theta_r = 0.5
+theta_r_rate = 0.1
+[timing]
+dt = 0.1
+duration = 1.0
+[init]
+layout = "explicit"
+[[init.robot]]
+x = 0.0
+y = 0.0
+[[init.robot]]
+x = 4.0
+y = 0.0
+[[init.robot]]
+x = 8.0
+y = 0.0
+"""
+
+
+def _track(ticks, toml=TRACK_TOML, pre=None):
+    """Feed a GoalTracker: ticks = [(state (x, y, theta, v, w) lists, u, tau, src, dst, kw)]; its Goals."""
+    scn = parse_scenario(toml)
+    tracker = GoalTracker(scn, pre or check_precondition(scn, initial_state(scn)))
+    for k, (st, u, tau, src, dst, kw) in enumerate(ticks):
+        state = State(*(np.array(a, dtype=float) for a in st))
+        tracker.update(k, round(k * scn.timing.dt * 1e9), state, np.array(u, float), np.array(tau, float),
+                       np.array(src, np.int64), np.array(dst, np.int64), **kw)
+    return tracker.result()
+
+
+def _line(k, theta_off=(0.0, 0.0, 0.0), v=(1.0, 1.0, 1.0), x=(0.0, 4.0, 8.0)):
+    """Three robots on a line, headings theta_r(t_k) + theta_off."""
+    ref = 0.5 + 0.1 * k * 0.1
+    return [list(x), [0.0] * 3, [ref + o for o in theta_off], list(v), [0.0] * 3]
+
+
+CHAIN = ([0, 1, 1, 2], [1, 0, 2, 1])  # src, dst: 0 - 1 - 2
+
+
+def test_tracker_convergence_times_are_after_the_last_violation():
+    """A heading 0.02 off until tick 4 (and 2 pi off, i.e. aligned, always); speeds 0.5 apart until
+    tick 6: t_heading = 0.5 s, t_speed = 0.7 s. Mutants killed: theta_r without its rate, no wrap,
+    >= tol read as >, the time of the violating tick instead of the next, max - min as max + min."""
+    ticks = []
+    for k in range(10):
+        off = (2 * math.pi, 0.02 if k <= 4 else 0.0099, -0.0099)
+        v = (1.0, 1.5 if k <= 6 else 1.0 + 0.0099, 1.0)
+        ticks.append((_line(k, off, v), [0.0] * 3, [0.0] * 3, *CHAIN, {}))
+    g = _track(ticks)
+    assert (g.t_heading_s, g.t_speed_s) == (0.5, 0.7), f"{g.t_heading_s}, {g.t_speed_s}"
+    exact = [(_line(k, (0.0, 0.01 if k == 2 else 0.0, 0.0), (0.0, 0.01 if k == 3 else 0.0, 0.0)), [0.0] * 3, [0.0] * 3, *CHAIN, {}) for k in range(10)]
+    g = _track(exact)
+    assert (g.t_heading_s, g.t_speed_s) == (0.3, 0.4), f"exactly at the tolerance is a violation: {g.t_heading_s}, {g.t_speed_s}"
+    assert (g.max_abs_u, g.max_abs_tau, g.clips_u, g.clips_tau) == (0.0, 0.0, 0, 0), "no command, nothing clipped (nothing passed)"
+    just_in = _track([(_line(k, (0.0, 0.0099995, 0.0)), [0.0] * 3, [0.0] * 3, *CHAIN, {}) for k in range(3)])
+    assert just_in.t_heading_s == 0.0, "0.0099995 rad off is within the tolerance (decided exactly near it)"
+    one = parse_scenario(TRACK_TOML.split("[[init.robot]]")[0] + "[[init.robot]]\nx = 0.0\ny = 0.0\n")
+    off = _track([([[0.0], [0.0], [0.5 + 0.01 * k + 0.3], [1.0], [0.0]], [0.0], [0.0], [], [], {}) for k in range(3)], toml=to_toml(one))
+    assert off.t_heading_s is None and off.bound_u == 0.0, f"a single robot 0.3 rad off never converges; with no neighbour its bound is 0: {off}"
+    still = [(_line(k, (0.0, 0.0, 0.5 if k == 9 else 0.0), (1.0, 1.0, 2.0 if k == 9 else 1.0)), [0.0] * 3, [0.0] * 3, *CHAIN, {}) for k in range(10)]
+    g = _track(still)
+    assert (g.t_heading_s, g.t_speed_s) == (None, None), f"violated at the last tick: never converged, got {g.t_heading_s}, {g.t_speed_s}"
+    always = _track([(_line(k), [0.0] * 3, [0.0] * 3, *CHAIN, {}) for k in range(10)])
+    assert (always.t_heading_s, always.t_speed_s) == (0.0, 0.0), f"{always.t_heading_s}, {always.t_speed_s}"
+    huge = _track([(_line(k, (4e6 * math.pi, 0.0, 0.0)), [0.0] * 3, [0.0] * 3, *CHAIN, {}) for k in range(3)])
+    assert huge.t_heading_s == 0.0, f"theta = theta_r + 2e6 (2 pi) is aligned: {huge.t_heading_s}"
+    huge_off = _track([(_line(k, (4e6 * math.pi + 0.3, 0.0, 0.0)), [0.0] * 3, [0.0] * 3, *CHAIN, {}) for k in range(3)])
+    assert huge_off.t_heading_s is None, f"theta = theta_r + 2e6 (2 pi) + 0.3 is off: {huge_off.t_heading_s}"
+
+
+def test_tracker_distances_collisions_commands_clips_and_size():
+    """d_min over every pair and tick, collisions = ticks below r0, the largest |u| and |tau| of
+    either sign, clip counts summed, robots/ticks/duration. Mutants killed: min -> max, < r0 ->
+    <= r0, abs dropped, += -> =, duration without the last step."""
+    ticks = []
+    for k in range(5):
+        x = (0.0, 4.0 - (3.5 if k == 2 else 0.0) - (3.0 if k == 3 else 0.0) - (3.2 if k == 4 else 0.0), 8.0)  # 0.5, 1.0 (= r0), 0.8 from robot 0
+        u = [0.1, -0.7 if k == 1 else 0.2, 0.3]
+        tau = [0.0, 0.0, -1.25 if k == 4 else 0.5]
+        ticks.append((_line(k, x=x), u, tau, *CHAIN, dict(clipped_u=k, clipped_tau=1)))
+    g = _track(ticks)
+    assert g.d_min == 0.5 and g.collisions == 2, f"d_min {g.d_min}, collisions {g.collisions} (r0 = 1: ticks 2 and 4 are closer)"
+    assert g.precondition_ok is True and g.v1max == check_precondition(parse_scenario(TRACK_TOML), initial_state(parse_scenario(TRACK_TOML))).v1max, g
+    assert (g.max_abs_u, g.max_abs_tau) == (0.7, 1.25), (g.max_abs_u, g.max_abs_tau)
+    assert (g.clips_u, g.clips_tau) == (0 + 1 + 2 + 3 + 4, 5), (g.clips_u, g.clips_tau)
+    assert (g.robots, g.ticks, g.duration_s) == (3, 5, 0.5), (g.robots, g.ticks, g.duration_s)
+    hinted = _track([(st, u, tau, s, d, dict(kw, d_min=9.0)) for st, u, tau, s, d, kw in ticks])
+    assert hinted.d_min == 9.0, f"a caller's exact d_min is used: {hinted.d_min}"
+
+
+def test_tracker_connectivity_from_tick_one():
+    """Tick 0's empty graph is not a disconnection; losing the edge 1 - 2 at tick 3 is, with or
+    without a hint; a hint 'nothing removed' keeps the verdict. Mutants killed: tick >= 1 -> > 1 or
+    >= 0, the first graph not checked, setdiff1d direction, graph_ok not updated."""
+    def run(edges_by_tick, **kw):
+        return _track([(_line(k), [0.0] * 3, [0.0] * 3, *e, kw) for k, e in enumerate(edges_by_tick)]).connected
+
+    empty = ([], [])
+    broken = ([0, 1], [1, 0])
+    assert run([empty, CHAIN, CHAIN, CHAIN]), "tick 0 has no edges by construction"
+    assert not run([empty, CHAIN, CHAIN, broken, CHAIN]), "edge 1 - 2 lost at tick 3"
+    assert not run([empty, broken, CHAIN]), "the first graph (tick 1) is checked"
+    assert not run([empty, CHAIN, broken], edges_removed=True), "hint: removed -> checked"
+    assert not run([empty, broken, CHAIN], edges_removed=False), "the first graph is checked even when the caller says nothing was removed"
+    assert run([empty, CHAIN, broken], edges_removed=False), "later, the caller's word is taken (its hint is exact in zflock sim)"
+    assert run([empty, CHAIN, ([0, 1, 2], [1, 2, 0])]), "one direction per pair is enough: the graph is taken undirected"
+    apart = parse_scenario(TRACK_TOML.replace("x = 8.0", "x = 80.0"))
+    pre = check_precondition(apart, initial_state(apart))
+    assert not pre.connected and not _track([(_line(k), [0.0] * 3, [0.0] * 3, *CHAIN, {}) for k in range(3)], pre=pre).connected, "G(0) disconnected"
+
+
+def test_tracker_bounds_and_obstacle_clearance():
+    """bound_u = (N - 1 + obstacles)(max|phi| + M1), bound_tau = max|theta_r''| + M2 + 2 pi k_theta with
+    the largest |beta theta''| fed (tests/helpers/paper.py); clearance = min distance to a surface,
+    contacts = ticks at or inside one. Mutants killed: N - 1 -> N, obstacles not counted, abs of
+    theta'' dropped, clearance not minimised, c <= 0 -> c < 0."""
+    toml = TRACK_TOML + "[[obstacles]]\nx = 0.0\ny = 3.0\nradius = 1.0\n[[obstacles]]\nx = 50.0\ny = 50.0\nradius = 1.0\n"
+    ticks = []
+    for k in range(5):
+        st = _line(k)
+        st[1] = [{0: 0.0, 1: 0.0, 2: 1.5, 3: 2.0, 4: 2.5}[k], 0.0, 0.0]  # robot 0 at (0, y): 2, 2, 0.5, 0 (on the surface), -0.5 (inside)
+        ddot = np.array([0.5, -3.0 if k == 1 else 0.1])
+        ticks.append((st, [0.0] * 3, [0.0] * 3, *CHAIN, dict(beta_theta_ddot=ddot)))
+    g = _track(ticks, toml=toml)
+    p = parse_scenario(toml).params
+    want_u, want_tau = paper.flock_bounds(3, 2, 3.0, p)
+    assert g.bound_u == pytest.approx(want_u, rel=1e-12) and g.bound_tau == pytest.approx(want_tau, rel=1e-12), (g.bound_u, g.bound_tau, want_u, want_tau)
+    assert g.obstacle_clearance == -0.5 and g.obstacle_contacts == 2, (g.obstacle_clearance, g.obstacle_contacts)
+    free = _track(ticks[:2], toml=toml)
+    assert free.obstacle_clearance == pytest.approx(2.0) and free.obstacle_contacts == 0, free.obstacle_clearance
+    none = _track([(_line(k), [0.0] * 3, [0.0] * 3, *CHAIN, {}) for k in range(2)])
+    assert none.obstacle_clearance is None and none.bound_tau == pytest.approx(paper.flock_bounds(3, 0, 0.0, p)[1], rel=1e-12), none
+
+
+def test_tracker_precondition_values_and_warnings():
+    """V1(0) = 1/2 sum_i sum_j U(r_ij) + 1/2 sum v_i^2 (U from the paper's bump, integrated here
+    independently), edges of rule 1, and the three warnings. Mutants killed: one direction of each
+    edge only, 1/2 dropped, the V1max form tested when U(R0 - eps2) = 0, warnings not raised."""
+    scn = parse_scenario(TRACK_TOML.replace("[init]", "[init]").replace("x = 8.0", "x = 5.5"))  # robot 2 at 1.5 from robot 1: U > 0
+    st = initial_state(scn)
+    pre = check_precondition(scn, st)
+    p = scn.params
+    s = np.linspace(p.r0, p.a, 200_001)[1:-1]
+    p1 = paper.bump_peaks(p)[0]
+    h1, s0 = (p.a - p.r0) / 2, (p.a + p.r0) / 2
+
+    def u_of(r):  # U(r) = U_M + integral_{r0}^{r} phi on the repulsive branch (r in (r0, a))
+        ss = s[s <= r]
+        return p.U_M + np.trapezoid(p1 * np.exp(-((ss - s0) ** 2) / (h1**2 - (ss - s0) ** 2)), ss)
+
+    pairs = [(0, 1, 4.0), (1, 2, 1.5), (0, 2, 5.5)]  # 4.0 and 5.5 are in the dead zone [a, A] = [3, 6]: U = 0
+    want = 0.5 * 2 * sum(u_of(r) if r < p.a else 0.0 for _i, _j, r in pairs) + 0.5 * float(np.dot(st.v, st.v))
+    assert pre.edges == 3 and pre.connected and pre.v1_0 == pytest.approx(want, rel=1e-6), (pre.edges, pre.v1_0, want)
+    assert pre.ok == (want < p.U_M) and not pre.warnings, pre.warnings
+    moving = parse_scenario(TRACK_TOML.replace("x = 0.0\ny = 0.0", "x = 0.0\ny = 0.0\nv = 5.0").replace("x = 4.0\ny = 0.0", "x = 4.0\ny = 0.0\nv = 2.0")
+                            .replace("x = 8.0\ny = 0.0", "x = 8.0\ny = 0.0\nv = 1.0"))  # dead-zone pairs: V1(0) = (25 + 4 + 1) / 2 = U_M exactly
+    pre = check_precondition(moving, initial_state(moving))
+    assert pre.v1_0 == 15.0 and pre.v1max == 15.0 and not pre.ok and pre.U_M == 15.0, f"V1(0) = U_M is outside the basin (V1(0) < U_M needed): {pre}"
+    assert pre.warnings == ["V1(0) = 15.000 >= U_M = 15.0: outside the basin where collision avoidance and connectivity are guaranteed"], pre.warnings
+    apart = parse_scenario(TRACK_TOML.replace("x = 8.0", "x = 80.0"))
+    pre = check_precondition(apart, initial_state(apart))
+    assert not pre.ok and pre.warnings == ["G(0) is not connected: the theorem's cohesion guarantee does not apply"], pre
+    strict = parse_scenario(TRACK_TOML.replace("theta_r = 0.5", "theta_r = 0.5\neps2 = 1.0"))  # U(R0 - eps2) = U(7) > 0: the paper's V1max form
+    pre = check_precondition(strict, initial_state(strict))
+    v0 = initial_state(strict).v
+    assert pre.v1max == pytest.approx(0.5 * float(v0 @ v0) + 3 * control.coordination(np.array([7.0]), strict.params)[0]), pre.v1max
+    assert pre.v1max >= strict.params.U_M and [w for w in pre.warnings if "V1max" in w] == [f"paper's V1max = {pre.v1max:.3f} >= U_M = 15.0"], pre.warnings
+    assert not any("eq. V10" in w for w in pre.warnings), f"V1(0) = {pre.v1_0} is below V1max - U(7): {pre.warnings}"
+
+
+def test_goals_table_marks_fails():
+    g = _track([(_line(k, (0.0, 0.5, 0.0)), [0.0] * 3, [0.0] * 3, *CHAIN, {}) for k in range(3)])
+    table = goals_table(g, "t")
+    lines = {line.split(None, 1)[1].split("  ")[0]: line.split()[0] for line in table.splitlines()[1:]}
+    assert lines["heading converged (s)"] == "FAIL" and lines["speed converged (s)"] == "ok" and lines["graph connected"] == "ok", table
+    assert table.splitlines()[0] == "t: 3 robots, 3 ticks, 0.3 s" and "never" in table and "obstacle" not in table, table
+    toml = TRACK_TOML + "[[obstacles]]\nx = 0.0\ny = 30.0\nradius = 1.0\n"
+    g = _track([(_line(k), [0.25, -0.5, 0.0], [0.0, 0.125, 0.0], *CHAIN, {}) for k in range(3)], toml=toml)
+    p = parse_scenario(toml).params
+    bu, bt = paper.flock_bounds(3, 1, 0.0, p)
+    assert goals_table(g, "run") == "\n".join([
+        "run: 3 robots, 3 ticks, 0.3 s",
+        "  ok   heading converged (s)     0.00",
+        "  ok   speed converged (s)       0.00",
+        "  ok   min distance              4.000",
+        "  ok   graph connected           True",
+        f"  ok   max |u| / bound           0.500 / {bu:.3f}",
+        f"  ok   max |tau| / bound         0.125 / {bt:.3f}",
+        "  ok   obstacle clearance        29.000",
+        f"  ok   precondition V1(0) < U_M  True (V1(0) = {g.v1_0:.3f})",
+    ]), goals_table(g, "run")
+
+
+def test_zflock_scenarios_lists_the_builtins_and_prints_one_in_full(tmp_path):
+    """``zflock scenarios``: one line per built-in with its size and length; ``zflock scenarios NAME``
+    prints TOML that loads back to exactly the built-in (every default filled in, so it is a
+    template). Mutants killed: a built-in left out, the defaults not written, the wrong scenario printed."""
+    from zflock.config import builtin_names
+
+    listing = zflock("scenarios", cwd=tmp_path)
+    assert listing.returncode == 0, listing.stderr
+    rows = {line.split()[0]: line.split()[1:5] for line in listing.stdout.splitlines()}
+    assert set(rows) == set(builtin_names()) >= {"paper-free", "paper-obstacle", "random"}, listing.stdout
+    for name in builtin_names():
+        scn = load_scenario(name)
+        assert rows[name][:4] == [str(scn.robots), "robots", f"{scn.timing.duration:g}", "s"], f"{name}: {rows[name]}"
+        shown = zflock("scenarios", name, cwd=tmp_path)
+        assert shown.returncode == 0, shown.stderr
+        back = tmp_path / f"{name}.toml"
+        back.write_text(shown.stdout)
+        assert load_scenario(back) == scn, f"zflock scenarios {name} does not load back to {name}"
+        assert "[params]" in shown.stdout and "[runtime]" in shown.stdout and "stale_after" in shown.stdout, f"{name}: defaults missing"
+    bad = zflock("scenarios", "nope", cwd=tmp_path)
+    assert bad.returncode == 2 and "no scenario 'nope'" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+
+
+@pytest.mark.parametrize(
+    "change, warning",
+    [
+        (("x = 8.0", "x = 80.0"), "G(0) is not connected"),
+        (("x = 8.0", "x = 5.05"), "V1(0) = "),  # U(1.05) ~ U_M: outside the basin
+        (("theta_r = 0.5", "theta_r = 0.5\neps2 = 1.0"), "paper's V1max = "),  # U(R0 - eps2) > 0: the paper's stricter form
+    ],
+    ids=["disconnected", "V1(0) >= U_M", "V1max"],
+)
+def test_zflock_sim_warns_about_a_start_outside_the_theorem(tmp_path, change, warning):
+    """The start conditions are checked before the run and reported on stderr (the run still runs,
+    exit 0); a start inside them gives no warning. Mutant killed: warnings collected but not printed."""
+    bad = tmp_path / "bad.toml"
+    good = tmp_path / "good.toml"
+    bad.write_text(TRACK_TOML.replace(*change).replace("x = 0.0\ny = 0.0", "x = 0.0\ny = 0.0\nv = 1.0" if "5.05" in change[1] else "x = 0.0\ny = 0.0"))
+    good.write_text(TRACK_TOML)
+    p = zflock("sim", str(bad), "--no-record", "--json", cwd=tmp_path)
+    assert p.returncode == 0 and f"zflock sim: warning: {warning}" in p.stderr, f"{change}: rc {p.returncode}, stderr {p.stderr!r}"
+    assert json.loads(p.stdout)["precondition"]["ok"] is False, p.stdout
+    q = zflock("sim", str(good), "--no-record", "--json", cwd=tmp_path)
+    assert q.returncode == 0 and "warning" not in q.stderr and json.loads(q.stdout)["precondition"]["ok"] is True, q.stderr
+
+
+def test_bench_sim_prints_its_table_in_a_tiny_mode(monkeypatch, capsys):
+    """python -m zflock.tools.bench.sim with tiny runs: a header, one row per case, the numbers of
+    the runs it made (robots, ticks, messages written). Not its speed."""
+    from zflock.tools.bench import sim as bench
+
+    monkeypatch.setattr(bench, "RANDOM_RUNS", ((12, 30),))
+    monkeypatch.setattr(bench, "RECORDED_TICKS", 20)
+    assert bench.main() == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("zflock sim benchmark:") and lines[1].split()[:3] == ["case", "robots", "ticks"] and set(lines[2]) == {"-"}, lines[:3]
+    rows = lines[3:]
+    assert [r[:28].strip() for r in rows] == ["random, no recording", "paper-free, no recording", "paper-free, recording"], rows
+    cells = [r[28:].split() for r in rows]
+    assert [c[:2] for c in cells] == [["12", "30"], ["15", "20"], ["15", "20"]], cells
+    assert all(c[7] in ("ok", "violated") and float(c[2]) >= 0 for c in cells), cells
+    msgs = int(cells[2][8].replace(",", ""))
+    assert msgs >= 20 * 15 * 2 + 20, f"a 20-tick recording of 15 robots holds odom + cmd per robot-tick and a graph per tick: {msgs}"

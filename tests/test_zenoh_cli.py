@@ -5,21 +5,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
-import subprocess
-import sys
 import time
 
 import pytest
 import zenoh
+from helpers import free_port, recv_within, zflock
 
 from zflock.zenoh_cli import ZenohConfigError, add_zenoh_arguments, zenoh_config
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _config(argv: list[str], **defaults) -> zenoh.Config:
@@ -107,7 +99,7 @@ def test_bad_mode_is_a_usage_error():
 
 def test_flag_built_configs_talk_through_a_router_session():
     """The router config of `zflock router` and the client config of the nodes, in real sessions."""
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     router_conf = _config(["-l", endpoint], mode="router", modes=("router",))
     client_conf = _config(["-e", endpoint])
     with zenoh.open(router_conf), zenoh.open(client_conf) as a, zenoh.open(client_conf) as b:
@@ -120,21 +112,7 @@ def test_flag_built_configs_talk_through_a_router_session():
         assert got is not None and got.payload.to_bytes() == b"hello", f"nothing through the router at {endpoint}"
 
 
-def recv_within(sub, timeout_s: float):
-    """The next sample within timeout_s (bounded poll), else None."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        s = sub.try_recv()
-        if s is not None:
-            return s
-        time.sleep(0.002)
-    return None
-
-
 def test_node_rejects_bad_run_id_with_exit_2():
-    r = subprocess.run(
-        [sys.executable, "-m", "zflock.tools.cli", "world", "paper-free", "--run", "a/b"],
-        capture_output=True, text=True, timeout=60,
-    )
+    r = zflock("world", "paper-free", "--run", "a/b", timeout=60)
     assert r.returncode == 2, f"rc={r.returncode} stderr={r.stderr}"
     assert "run id" in r.stderr, r.stderr

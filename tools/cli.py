@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from zflock.errors import ZflockError
@@ -17,11 +18,34 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("zflock.tools.launcher", "start router, world, recorder and N robot processes; print the goals"),
     "analyze": ("zflock.tools.analyze", "goals, communication statistics and plots from a recording"),
     "scenarios": ("zflock.tools.scenarios_cmd", "list the built-in scenarios (or print one as TOML)"),
+    "replay": ("zflock.tools.replay_cmd", "play a recording to Foxglove over WebSocket (live view)"),
+    "compose": ("zflock.tools.compose_cmd", "write the Docker Compose demo (docker/compose.yaml) for a scenario"),
+    "secure": ("zflock.tools.secure_cmd", "make a secured deployment: CA, certificates, credentials, router access control"),
+    "attack": ("zflock.tools.attack_cmd", "replay the known attacks on real runs; print attack -> refused/detected/believed"),
     "world": ("zflock.world.node", "the world process: true state, clock, physics, obstacle agents"),
     "agent": ("zflock.agent.node", "one robot process"),
     "record": ("zflock.nodes.recorder", "record a run's whole key space to MCAP"),
     "router": ("zflock.nodes.router", "a Zenoh router (a Python session in router mode)"),
 }
+
+
+def emit(text: str) -> None:
+    """Print a command's result (a goals table, JSON) on stdout, or on stderr if stdout is gone.
+
+    Under ``zflock run | tee log`` a Ctrl-C reaches tee too: it exits, and the table printed after
+    the run has stopped would be lost (and Python's failed flush at exit would change the exit
+    status). Then the table goes to stderr, still the terminal, and stdout to /dev/null.
+    """
+    try:
+        sys.stdout.write(text + "\n")
+        sys.stdout.flush()
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        try:
+            sys.stderr.write(text + "\n")
+            sys.stderr.flush()
+        except OSError:
+            pass  # nowhere left to write to; the exit status still says how the run ended
 
 
 def _top_parser() -> argparse.ArgumentParser:

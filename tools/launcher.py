@@ -19,6 +19,7 @@ other machines start with the printed ``zflock agent --id I --run RUN -e ENDPOIN
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import os
 import signal
@@ -36,13 +37,20 @@ from tqdm import tqdm
 from zflock import keys, protocol
 from zflock.config import Scenario, load_scenario, to_toml
 from zflock.errors import LaunchError, ProtocolError, ScenarioError
+from zflock.layouts import initial_state
 from zflock.nodes.runner import Stopped, StopSignals, probability
+from zflock.tools.cli import emit
+from zflock.tools.fits import BASE_RSS_MB, ROBOT_RSS_MB, check_memory, mem_available_mb  # noqa: F401 - re-exported
+from zflock.world.goals import check_precondition
 from zflock.zenoh_cli import add_zenoh_arguments, open_session, zenoh_config
 
+# Above this the start check (all pairs within R) could take longer than the spawning it precedes.
+PRECONDITION_MAX_ROBOTS = 1000
 ROUTER_UP_S = 15.0  # the router must accept connections within this
 STOP_WORLD_S = 10.0  # the world announces the end and waits for the robots (bounded by its own linger)
 FINISH_S = 30.0  # the recorder drains and finishes the MCAP
 TERM_S = 5.0  # SIGTERM -> SIGKILL
+
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -53,11 +61,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the scenario's)")
     p.add_argument("--out", type=Path, default=Path("runs"), metavar="DIR", help="a fresh run folder is made under DIR (default runs/)")
     p.add_argument("--json", action="store_true", help="print the goals as `zflock analyze --json` does")
+    p.add_argument("-v", "--verbose", action="store_true", help="one health line per robot (default: robots folded into one line)")
+    p.add_argument("--live", nargs="?", type=int, const=8765, metavar="PORT",
+                   help="serve the run to Foxglove over WebSocket on 127.0.0.1:PORT (default 8765; needs foxglove-sdk)")
     p.add_argument("--connect", metavar="ENDPOINT", help="join this running router instead of starting one")
     p.add_argument("--local-robots", type=int, metavar="K", help="start only robots 0..K-1 here (others join via --connect)")
     p.add_argument(
         "--drop-states", type=probability, default=0.0, metavar="P",
         help="fault injection: every robot drops each received state message with probability P (seeded)",
+    )
+    p.add_argument("--force", action="store_true", help="start even if the robots do not fit in this machine's available memory")
+    p.add_argument(
+        "--secure", type=Path, metavar="DIR",
+        help="a secured run (`zflock secure init DIR --robots N`): TLS, a credential per node, the router's access control",
     )
 
 
@@ -183,13 +199,15 @@ def wait_for_recorder(launch: Launch, recorder: Child, mcap: Path) -> bool:
     return True
 
 
-def start_router(launch: Launch) -> tuple[Child, str]:
+def start_router(launch: Launch, stop: StopSignals | None = None, secure: list[str] | None = None) -> tuple[Child, str]:
     for _ in range(3):  # a free port can be taken between asking and binding: try another
         endpoint = f"tcp/127.0.0.1:{free_port()}"
-        router = launch.start("router", ["router", "-l", endpoint])
+        router = launch.start("router", ["router", "-l", endpoint, *(secure or [])])
         port = int(endpoint.rsplit(":", 1)[1])
         deadline = time.monotonic() + ROUTER_UP_S
         while router.alive() and time.monotonic() < deadline:
+            if stop is not None and stop.requested:
+                raise Stopped(stop.signum)
             try:
                 socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
                 return router, endpoint
@@ -200,11 +218,21 @@ def start_router(launch: Launch) -> tuple[Child, str]:
     raise LaunchError(f"the router did not come up; see {router.log}:\n{launch.tail(router)}")
 
 
-def client_config(endpoint: str) -> zenoh.Config:
+def start_robots(launch: Launch, stop: StopSignals, count: int, argv: list[str]) -> list[Child]:
+    """Robots 0..count-1; thousands take a while, so Ctrl-C stops the spawning too."""
+    robots: list[Child] = []
+    for i in range(count):
+        if stop.requested:
+            raise Stopped(stop.signum)
+        robots.append(launch.start(f"robot{i}", [*argv, "--id", str(i)], robot=True))
+    return robots
+
+
+def client_config(endpoint: str, secure: Path | None = None) -> zenoh.Config:
     """A client of ``endpoint`` with zflock's defaults (multicast off)."""
     p = argparse.ArgumentParser()
     add_zenoh_arguments(p, connect=[endpoint])
-    return zenoh_config(p.parse_args([]))
+    return zenoh_config(p.parse_args([] if secure is None else ["--secure", str(secure)]), "launcher")
 
 
 def progress_loop(session: zenoh.Session, scn: Scenario, run: str, launch: Launch, world: Child, stop: StopSignals, show: bool) -> protocol.WorldStatus | None:
@@ -249,10 +277,43 @@ def progress_loop(session: zenoh.Session, scn: Scenario, run: str, launch: Launc
     return last
 
 
-def run(args: argparse.Namespace) -> int:
-    scn = effective_scenario(args)
+@contextlib.contextmanager
+def _live_view(port: int | None, session: zenoh.Session, scn: Scenario, run: str):
+    """``--live``: the run served to Foxglove (``zflock.tools.live``) while it lasts."""
+    if port is None:
+        yield
+        return
+    from zflock.tools import live  # foxglove-sdk is only needed here
+
+    server = live.Server(f"zflock {run}", port)
+    bridge = live.Bridge(server, scn, run)
+    bridge.attach(session)
+    print(f"zflock run: live view on ws://127.0.0.1:{server.port} (Foxglove: Open connection -> Foxglove WebSocket)", file=sys.stderr)
+    try:
+        yield
+    finally:
+        bridge.close()
+        server.close()
+
+
+def preflight(args: argparse.Namespace, scn: Scenario) -> list[str]:
+    """What must hold before anything starts (robot count, memory, credentials); the nodes' ``--secure`` flags."""
     if args.local_robots is not None and not 0 <= args.local_robots <= scn.robots:
         raise ScenarioError(f"--local-robots {args.local_robots}: must be in 0..{scn.robots}")
+    check_memory(scn.robots if args.local_robots is None else args.local_robots, mem_available_mb(), args.force)
+    if scn.robots <= PRECONDITION_MAX_ROBOTS:  # outside the theorem: say so, run anyway
+        for warning in check_precondition(scn, initial_state(scn)).warnings:
+            print(f"zflock run: warning: {warning}", file=sys.stderr)
+    if args.secure is None:
+        return []
+    if not (args.secure / f"robot{scn.robots - 1}.json5").is_file():
+        raise LaunchError(f"--secure {args.secure}: no credentials for robot {scn.robots - 1} (zflock secure init {args.secure} --robots {scn.robots})")
+    return ["--secure", str(args.secure.resolve())]
+
+
+def run(args: argparse.Namespace) -> int:
+    scn = effective_scenario(args)
+    secure = preflight(args, scn)
     run_id = keys.new_run_id(scn.name)
     folder = args.out / run_id
     try:
@@ -270,19 +331,19 @@ def run(args: argparse.Namespace) -> int:
         if args.connect:
             endpoint = args.connect
         else:
-            _router, endpoint = start_router(launch)
+            _router, endpoint = start_router(launch, stop, secure)
         # Only the world reads the scenario file; robots and recorder ask the world for it over Zenoh.
-        common = ["--run", run_id, "-e", endpoint]
+        common = ["--run", run_id, "-e", endpoint, *secure]
         recorder = launch.start("recorder", ["record", *common, "--out", str(mcap)])
         local = scn.robots if args.local_robots is None else args.local_robots
         drop = ["--drop-states", repr(args.drop_states)] if args.drop_states else []
-        robots = [launch.start(f"robot{i}", ["agent", *common, "--id", str(i), *drop], robot=True) for i in range(local)]
+        robots = start_robots(launch, stop, local, ["agent", *common, *drop])
         world = launch.start("world", ["world", str(scenario_path), *common])
         print(f"zflock run: {run_id}: {scn.name}, {scn.robots} robots, {scn.runtime.mode}, {scn.timing.duration:g} s -> {folder}", file=sys.stderr)
         if local < scn.robots:
             print(f"zflock run: waiting for robots {local}..{scn.robots - 1}: start each with\n"
                   f"  zflock agent --id I --run {run_id} -e {endpoint}", file=sys.stderr)
-        with open_session(client_config(endpoint)) as session:
+        with open_session(client_config(endpoint, args.secure)) as session, _live_view(args.live, session, scn, run_id):
             status = progress_loop(session, scn, run_id, launch, world, stop, sys.stderr.isatty())
         if world.proc.returncode != 0:
             failure = f"the world exited with {world.proc.returncode}; see {world.log}:\n{launch.tail(world)}"
@@ -296,7 +357,8 @@ def run(args: argparse.Namespace) -> int:
         if world is not None and world.alive():
             world.signal(signal.SIGTERM)  # the world tells robots and recorder: aborted
             launch.wait([world], STOP_WORLD_S)
-        launch.wait([c for c in launch.children if c.name == "recorder"], FINISH_S)
+        if world is not None:  # without a world the recorder has nothing to finish
+            launch.wait([c for c in launch.children if c.name == "recorder"], FINISH_S)
     except LaunchError as exc:
         failure = str(exc)
     finally:
@@ -305,24 +367,21 @@ def run(args: argparse.Namespace) -> int:
         launch.stop([c for c in launch.children if c.name == "router"])  # last: the others talk through it
     if failure:
         print(f"zflock run: error: {failure}", file=sys.stderr)
-    return report(mcap, args.json, status, interrupted, failure)
+    return report(mcap, args.json, status, interrupted, failure, args.verbose)
 
 
-def report(mcap: Path, as_json: bool, status: protocol.WorldStatus | None, interrupted: bool, failure: str | None) -> int:
+def report(mcap: Path, as_json: bool, status: protocol.WorldStatus | None, interrupted: bool, failure: str | None, verbose: bool = False) -> int:
     from zflock.tools import analyze  # the analysis is only needed once the run is over
 
     if not mcap.exists():
         print(f"zflock run: no recording at {mcap}", file=sys.stderr)
-        return 1
+        return 130 if interrupted else 1
     try:
         a = analyze.analyze(mcap)
     except Exception as exc:  # noqa: BLE001 - a partial recording may not analyse; say so, keep the file
         print(f"zflock run: cannot analyse {mcap}: {exc}", file=sys.stderr)
         return 1
-    if as_json:
-        print(msgspec.json.encode(a.as_json()).decode())
-    else:
-        print(analyze.report(a))
+    emit(msgspec.json.encode(a.as_json()).decode() if as_json else analyze.report(a, verbose))  # kept under `| tee` and Ctrl-C
     print(f"zflock run: recording {mcap}", file=sys.stderr)
     if interrupted:
         return 130

@@ -18,6 +18,7 @@ import msgspec
 from zflock import config, keys
 from zflock.errors import ScenarioError
 from zflock.recording import Recorder, RunInfo
+from zflock.tools.cli import emit
 from zflock.world import goals as metrics
 from zflock.world.sim import simulate
 
@@ -31,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     out.add_argument("--out", type=Path, default=Path("runs"), metavar="DIR", help="a fresh run folder DIR/<run id>/ gets run.mcap (default runs/)")
     out.add_argument("--no-record", action="store_true", help="do not write a recording")
     p.add_argument("--json", action="store_true", help="print one JSON object (goals and precondition) on stdout, nothing else")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (there is none unless stderr is a terminal)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise ScenarioError(f"cannot create the run folder {folder}: {exc}") from exc
         path = folder / "run.mcap"
-    progress = not (args.quiet or args.json)
+    progress = not (args.quiet or args.json) and sys.stderr.isatty()  # a bar in a log file is noise
     if path is None:
         result = simulate(scn, run=run_id, progress=progress)
     else:
@@ -63,10 +64,11 @@ def run(args: argparse.Namespace) -> int:
             wall_s=result.wall_s,
             steps_per_s=result.steps_per_s,
         )
-        sys.stdout.write(msgspec.json.encode(doc).decode() + "\n")
+        emit(msgspec.json.encode(doc).decode())
         return 0
-    print(metrics.goals_table(goals, title=f"{scn.name} (seed {scn.seed})"))
-    print(f"simulated {goals.ticks} ticks in {result.wall_s:.2f} s ({result.steps_per_s:,.0f} steps/s)")
+    lines = [metrics.goals_table(goals, title=f"{scn.name} (seed {scn.seed})"),
+             f"simulated {goals.ticks} ticks in {result.wall_s:.2f} s ({result.steps_per_s:,.0f} steps/s)"]
     if path is not None:
-        print(f"recorded to {path}")
+        lines.append(f"recorded to {path}")
+    emit("\n".join(lines))
     return 0

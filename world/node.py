@@ -7,13 +7,13 @@ each live robot's ``cmd``, publishes the ``graph`` of the commands' neighbour li
 ``zflock sim`` shares). ``status`` goes waiting -> running -> done (or aborted) and is
 re-published whenever the set of live robots changes. It parses the scenario once and serves it
 (``nodes.spec.serve``) from start-up to its end, with robot I's current true state on ``?id=I``.
-Every command sample goes through one ``protocol.Intake``; a refused one is counted as
-``cmd_<reason>``.
+Every command sample goes through one ``protocol.Intake`` and ``nodes.plausibility`` (realtime:
+its ``CommandGate`` too); a refused one is counted as ``cmd_<reason>``, per sender as well.
 
-Robots are alive while their liveliness token (``keys.alive_robot``) is; a robot that dies
-(process killed: the token's DELETE arrives within milliseconds) is dropped from the wait and
-its command held at zero; its body keeps moving and its odometry keeps being published, so a
-restarted process picks up where its body is.
+A robot is a liveliness token (``keys.alive_robot``) that has commanded (``world.members``); one
+that dies (its token's DELETE arrives within milliseconds) or, in lockstep, sends no command
+within ``runtime.robot_timeout`` is dropped from the wait and its command held at zero; its body
+keeps moving and its odometry keeps being published, so a restarted process picks up there.
 
 Lockstep: tick 0 starts once every robot (and the recorder, unless ``--no-recorder``) is alive;
 then tick k+1 starts only when every live robot's command for tick k is in. The wait is a
@@ -27,11 +27,8 @@ world_hz x time_scale per wall second with the latest command of each robot; not
 from __future__ import annotations
 
 import argparse
-import logging
-import queue
 import threading
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
@@ -41,8 +38,10 @@ from zflock.config import Scenario, load_scenario
 from zflock.errors import ProtocolError
 from zflock.layouts import State, initial_state
 from zflock.nodes import runner, spec
+from zflock.nodes.plausibility import CommandGate, Plausible, claimed_robot
 from zflock.nodes.runner import Node, Stopped, Waker, run_id, tick_congestion
 from zflock.world import tick
+from zflock.world.members import Liveness, Members, barrier_take
 from zflock.world.tick import tick_time_ns
 from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session
 
@@ -60,46 +59,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-recorder", action="store_true", help="start without waiting for a recorder")
     p.add_argument("--start-timeout", type=float, default=120.0, metavar="S", help="abort if the robots are not all alive after S wall seconds (default 120)")
     add_zenoh_arguments(p, connect=[DEFAULT_ROUTER])
-
-
-@dataclass
-class Liveness:
-    """Who is alive, fed by the liveliness callback through a queue (the main loop applies it)."""
-
-    n: int
-    robots: set[int] = field(default_factory=set)
-    nodes: set[str] = field(default_factory=set)
-    events: queue.SimpleQueue = field(default_factory=queue.SimpleQueue)
-
-    def apply(self, log: logging.Logger) -> tuple[set[int], set[int]]:
-        """Apply queued events; returns (robots that appeared, robots that died)."""
-        born: set[int] = set()
-        died: set[int] = set()
-        while True:
-            try:
-                kind, key = self.events.get_nowait()
-            except queue.Empty:
-                return born, died
-            parts = key.split("/")
-            if len(parts) == 5 and parts[3] == "robot":
-                try:
-                    rid = int(parts[4])
-                except ValueError:
-                    continue
-                if not 0 <= rid < self.n:
-                    continue
-                if kind == zenoh.SampleKind.PUT and rid not in self.robots:
-                    self.robots.add(rid)
-                    born.add(rid)
-                    died.discard(rid)
-                    log.info("robot %d alive", rid)
-                elif kind == zenoh.SampleKind.DELETE and rid in self.robots:
-                    self.robots.discard(rid)
-                    died.add(rid)
-                    born.discard(rid)
-                    log.warning("robot %d died (liveliness token gone)", rid)
-            elif len(parts) == 4:
-                (self.nodes.add if kind == zenoh.SampleKind.PUT else self.nodes.discard)(parts[3])
 
 
 class World:
@@ -124,9 +83,16 @@ class World:
         self.state: State = initial_state(scn)
         self.applied = tick.nothing_applied(self.n)  # over the step that led to ``state``
         self.spec_q = spec.serve(session, run, scn, self.current_state, drops)
-        self.intake = protocol.Intake(run, self.n)
+        self.intake = protocol.Intake(run, self.n, len(scn.obstacles))
+        self.plausible = Plausible(scn)
+        rt = scn.runtime
+        self.gate = CommandGate(max(1, round(rt.stale_after / self.dt)), rt.control_hz * rt.time_scale)
+        self.robot_timeout = rt.robot_timeout
         self.obstacles = tick.Obstacles(scn)
         self.live = Liveness(self.n)
+        self.members = Members()
+        self.running = False
+        self.last_cmds: dict[int, protocol.Command] = {}  # lockstep: applied at the last tick (to spot a second sender late)
         cc = tick_congestion(scn.runtime.mode)
         self.odom_pub = [session.declare_publisher(keys.odom(run, i), congestion_control=cc) for i in range(self.n)]
         self.beta_pub = [session.declare_publisher(keys.beta(run, i), congestion_control=cc) for i in range(self.n)]
@@ -136,7 +102,8 @@ class World:
         self.status_pub = session.declare_publisher(keys.status(run), congestion_control=cc)
         self.health_pub = session.declare_publisher(keys.health(run, "world"))
         self.waker = Waker(session, keys.cmd(run, WAKE))
-        self.cmd_sub = session.declare_subscriber(keys.cmd(run, "*"), zenoh.handlers.FifoChannel(65536))
+        # A ring drops the oldest when full: a flood costs us samples, never a stalled Zenoh thread.
+        self.cmd_sub = session.declare_subscriber(keys.cmd(run, "*"), zenoh.handlers.RingChannel(max(65536, 64 * self.n)))
         self.alive_sub = session.liveliness().declare_subscriber(
             f"{keys.run_prefix(run)}/alive/**", drops.guard(self._on_alive, "alive"), history=True
         )
@@ -162,7 +129,7 @@ class World:
     def status(self, state: str, reason: str = "") -> None:
         msg = protocol.WorldStatus(
             run=self.run, tick=self.tick, t_ns=self.t_ns, state=state, ticks=self.ticks,
-            alive=sorted(self.live.robots), wall_ns=time.time_ns(), reason=reason,
+            alive=self.members.alive(self.live.robots, self.running), wall_ns=time.time_ns(), reason=reason,
         )
         self.status_pub.put(protocol.encode(msg))
 
@@ -192,8 +159,9 @@ class World:
             return None
         try:
             msg = self.intake.take(key, payload)
+            self.plausible.command(msg)
         except ProtocolError as exc:
-            self.drops.count(f"cmd_{exc.reason}", f"{key}: {exc}")
+            self.drops.count(f"cmd_{exc.reason}", f"{key[:200]}: {exc}", sender=claimed_robot(key, self.n))
             return None
         self.counters["cmds"] += 1
         return msg
@@ -202,9 +170,28 @@ class World:
         born, died = self.live.apply(self.log)
         self.counters["births"] += len(born)
         self.counters["deaths"] += len(died)
+        for i in died:
+            self.members.gone(i)
+            self.gate.forget(i)
         if born or died:
             self.status("running")  # at once, so that who watches the run sees a death within milliseconds
         return born, died
+
+    def _commanded(self, rid: int) -> None:
+        """A valid command from a token: it is a robot (again)."""
+        back = rid in self.members.timed_out
+        if self.members.commanded(rid):
+            if back:
+                self.log.warning("robot %d commands again after its timeout", rid)
+            self.status("running")
+
+    def _time_out(self, rids: set[int], k: int) -> None:
+        """Lockstep: no command within robot_timeout: dead (command held at zero) until it commands again."""
+        self.log.warning("tick %d: robots %s sent no command within %g s: declared dead", k, sorted(rids), self.robot_timeout)
+        for i in rids:
+            self.drops.count("robot_timeout", f"robot {i} at tick {k}", sender=i)
+        self.members.time_out(rids)
+        self.status("running")
 
     # -- start
     def wait_for_start(self, need_recorder: bool, timeout_s: float) -> bool:
@@ -235,6 +222,7 @@ class World:
 
     def run_lockstep(self) -> None:
         self._last_status = self._last_health = time.monotonic()
+        self.running = True
         self.status("running")
         for k in range(self.ticks):
             self._set_tick(k)
@@ -244,28 +232,31 @@ class World:
             self._tick_done()
 
     def _lockstep_commands(self, k: int) -> dict[int, protocol.Command]:
-        """The barrier: block until every live robot's command of tick k is in (a death releases it)."""
-        waiting = set(self.live.robots)
+        """The barrier: block until every robot's command of tick k is in (a death or robot_timeout releases it)."""
+        waiting = self.members.waiting(k, self.live.robots)
         cmds: dict[int, protocol.Command] = {}
+        conflicts: set[int] = set()
         t_wait = time.monotonic()
         while waiting:
+            waited = time.monotonic() - t_wait  # checked on every sample: a flood must not hold the barrier
+            if waited > self.robot_timeout:
+                self._time_out(waiting, k)
+                break
             sample = self.cmd_sub.try_recv() or self.stop.recv(self.cmd_sub)
             msg = self.take(sample)
             if msg is None:
                 _, died = self._apply_liveness()
                 waiting -= died
-                if time.monotonic() - t_wait > WATCHDOG_S:
+                if waited > WATCHDOG_S:
                     self.drops.count("slow_tick", f"tick {k}: waiting for robots {sorted(waiting)}")
                 continue
-            if msg.tick != k:
-                self.drops.count("cmd_stale", f"robot {msg.id} tick {msg.tick} at tick {k}")
-            elif msg.id in cmds:
-                self.drops.count("cmd_duplicate", f"robot {msg.id} tick {k}")
-            elif msg.id not in self.live.robots:
-                self.drops.count("cmd_not_alive", f"robot {msg.id}")
-            else:
-                cmds[msg.id] = msg
+            if barrier_take(msg, k, self.live.robots, cmds, conflicts, self.last_cmds, self.drops):
+                self._commanded(msg.id)
+            if msg.id in cmds:
                 waiting.discard(msg.id)
+        for i in conflicts:  # two senders for one robot at this tick: neither steers it
+            cmds.pop(i, None)
+        self.last_cmds = cmds
         return cmds
 
     def _tick_done(self) -> None:
@@ -284,6 +275,7 @@ class World:
     def run_realtime(self) -> None:
         period = self.dt / self.scn.runtime.time_scale  # wall seconds per step
         latest: dict[int, protocol.Command] = {}
+        self.running = True
         self.status("running")
         self._warm_up(period, latest)
         t0 = self._last_status = self._last_health = time.monotonic()
@@ -303,15 +295,18 @@ class World:
             self._tick_done()
 
     def _latest_commands(self, latest: dict[int, protocol.Command]) -> None:
+        now = time.monotonic()
         while (sample := self.cmd_sub.try_recv()) is not None:
             msg = self.take(sample)
             if msg is None or msg.id not in self.live.robots:
                 continue
-            old = latest.get(msg.id)
-            if old is not None and (msg.tick, msg.seq) < (old.tick, old.seq):
-                self.drops.count("cmd_out_of_order", f"robot {msg.id}")
+            try:
+                self.gate.admit(msg, self.tick, now)
+            except ProtocolError as exc:
+                self.drops.count(f"cmd_{exc.reason}", str(exc), sender=msg.id)
                 continue
             latest[msg.id] = msg
+            self._commanded(msg.id)
 
     def _warm_up(self, period: float, latest: dict[int, protocol.Command]) -> None:
         """Realtime: hold the clock at X_0 until every live robot commands with the neighbours it
@@ -352,6 +347,10 @@ class World:
         then close what the world declared that callbacks use (the scenario queryable last)."""
         if state == "done":
             self._set_tick(self.ticks)
+        self.live.ended = True
+        if state == "aborted":  # first: a robot believes an abort once no world token is left (agent.ending)
+            self.token.undeclare()
+        self.running = False  # the end's status lists the tokens still there: whom it waits for
         self._stop_watchdog.set()
         deadline = time.monotonic() + DONE_LINGER_S
         while True:

@@ -18,8 +18,14 @@ from msgspec import Meta, Struct
 
 from zflock.errors import ScenarioError
 
-Positive = Annotated[float, Meta(gt=0)]
-NonNegative = Annotated[float, Meta(ge=0)]
+# Finite values are bounded too: a scenario with x = 1e308 or R0 = 1e300 is refused with the
+# key named (msgspec's path), rather than overflowing the laws or the arena checks later.
+BIG = 1e9
+Positive = Annotated[float, Meta(gt=0, le=BIG)]
+NonNegative = Annotated[float, Meta(ge=0, le=BIG)]
+Coord = Annotated[float, Meta(ge=-1e7, le=1e7)]  # a position [m]
+Angle = Annotated[float, Meta(ge=-1e6, le=1e6)]  # a heading [rad] (continuous, never wrapped)
+Rate = Annotated[float, Meta(ge=-1e4, le=1e4)]  # a speed or turn rate [m/s, rad/s]
 
 
 class _Conf(Struct, forbid_unknown_fields=True, frozen=True, kw_only=True):
@@ -53,8 +59,8 @@ class LawParams(_Conf):
     L2: Positive = 1.0
     M2: Positive = 1.0
     k_theta: Positive = 1.5
-    theta_r: float = math.pi / 2  # desired flock heading at t = 0 [rad]
-    theta_r_rate: float = 0.0  # its constant rate [rad/s]: theta_r(t) = theta_r + rate * t
+    theta_r: Angle = math.pi / 2  # desired flock heading at t = 0 [rad]
+    theta_r_rate: Rate = 0.0  # its constant rate [rad/s]: theta_r(t) = theta_r + rate * t
     sensing_range: Positive = 3.0  # a robot senses an obstacle whose surface is closer than this [m]
 
     def __post_init__(self) -> None:
@@ -80,12 +86,12 @@ class Leader(_Conf):
     """Robot ``id`` drives the flock at ``v_r`` while it senses no obstacle (obstacle study)."""
 
     id: Annotated[int, Meta(ge=0)] = 0
-    v_r: float = 0.2
+    v_r: Rate = 0.2
 
 
 class Obstacle(_Conf):
-    x: float
-    y: float
+    x: Coord
+    y: Coord
     radius: Positive
 
 
@@ -93,8 +99,19 @@ class Limits(_Conf):
     """Actuator limits the world applies (clips are counted). Infinite by default: the laws are
     bounded by design, so the paper's studies never clip."""
 
-    u_max: Positive = math.inf
-    tau_max: Positive = math.inf
+    u_max: Annotated[float, Meta(gt=0)] = math.inf
+    tau_max: Annotated[float, Meta(gt=0)] = math.inf
+
+
+class Arena(_Conf):
+    """What is physically plausible: every state, odometry and command a node receives is checked
+    against it (``zflock.nodes.plausibility``), and a start outside it is refused. Generous by
+    default (the paper's studies stay within 25 m, 1 m/s and 5 rad/s); a real site sets its own."""
+
+    half_size: Annotated[float, Meta(gt=0, le=1e7)] = 10_000.0  # every robot has |x|, |y| <= this [m]
+    v_max: Annotated[float, Meta(gt=0, le=1e4)] = 20.0  # |v| of any robot [m/s]
+    w_max: Annotated[float, Meta(gt=0, le=1e4)] = 20.0  # |w| of any robot [rad/s]
+    cmd_max: Annotated[float, Meta(gt=0, le=1e12)] = 1e6  # |u|, |tau| of any command
 
 
 class Timing(_Conf):
@@ -112,14 +129,18 @@ class Runtime(_Conf):
     cell_size: Positive = 4.0  # side of a key-space grid cell [m]
     subscribe_margin: NonNegative = 2.0  # cells cover range + margin; re-subscribe after margin/2 [m]
     stale_after: Positive = 0.5  # realtime: a neighbour state older than this is ignored [s]
+    # Lockstep: a robot whose command has not come within this many wall seconds is declared dead
+    # (its command held at zero) and the run goes on. Well above the robots' 1 s wait for a dead
+    # neighbour, and above the stall of robots starved by a 10,000 msg/s flood on 2 cores (3 s seen).
+    robot_timeout: Annotated[float, Meta(gt=0, le=3600)] = 10.0
 
 
 class CirclesLayout(_Conf, tag="circles", tag_field="layout"):
     """The paper's start: x_i = G sin(pi (i-1)/G + pi), y_i = G cos(...), G = 4 for i < 6 else 8."""
 
     robots: Annotated[int, Meta(ge=1, le=1_000_000)] = 15
-    theta_range: tuple[float, float] = (-math.pi, math.pi)
-    speed_range: tuple[float, float] = (0.0, 1.0)
+    theta_range: tuple[Angle, Angle] = (-math.pi, math.pi)
+    speed_range: tuple[Rate, Rate] = (0.0, 1.0)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -136,8 +157,8 @@ class RandomLayout(_Conf, tag="random", tag_field="layout"):
     robots: Annotated[int, Meta(ge=1, le=1_000_000)] = 30
     spacing: Positive = 3.5  # minimum pairwise distance [m]
     link: Positive = 5.5  # each robot is placed within this of an earlier one [m]; < R0 - eps2
-    theta_range: tuple[float, float] = (-math.pi, math.pi)
-    speed_range: tuple[float, float] = (0.0, 1.0)
+    theta_range: tuple[Angle, Angle] = (-math.pi, math.pi)
+    speed_range: tuple[Rate, Rate] = (0.0, 1.0)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -150,11 +171,11 @@ class RandomLayout(_Conf, tag="random", tag_field="layout"):
 
 
 class RobotStart(_Conf, array_like=False):
-    x: float
-    y: float
-    theta: float = 0.0
-    v: float = 0.0
-    w: float = 0.0
+    x: Coord
+    y: Coord
+    theta: Angle = 0.0
+    v: Rate = 0.0
+    w: Rate = 0.0
 
 
 class ExplicitLayout(_Conf, tag="explicit", tag_field="layout"):
@@ -174,6 +195,7 @@ class Scenario(_Conf):
     timing: Timing = Timing()
     limits: Limits = Limits()
     runtime: Runtime = Runtime()
+    arena: Arena = Arena()
     leader: Leader | None = None
     obstacles: list[Obstacle] = []
     init: Layout = CirclesLayout()
@@ -183,6 +205,7 @@ class Scenario(_Conf):
         n = robot_count(self.init)
         if self.leader is not None and self.leader.id >= n:
             raise ValueError(f"leader.id {self.leader.id} is not a robot id (0..{n - 1})")
+        _check_in_arena(self)
 
     @property
     def ticks(self) -> int:
@@ -191,6 +214,25 @@ class Scenario(_Conf):
     @property
     def robots(self) -> int:
         return robot_count(self.init)
+
+
+def _check_in_arena(scn: Scenario) -> None:
+    """Starts and obstacles inside the arena, start speeds within its limits: else the run's own
+    states would be refused as implausible."""
+    ar = scn.arena
+    where: list[tuple[str, float, float]] = []  # (key, value, bound)
+    if isinstance(scn.init, ExplicitLayout):
+        for i, r in enumerate(scn.init.robot):
+            k = f"init.robot[{i}]"
+            where += [(f"{k}.x", r.x, ar.half_size), (f"{k}.y", r.y, ar.half_size), (f"{k}.v", r.v, ar.v_max), (f"{k}.w", r.w, ar.w_max)]
+    else:
+        lo, hi = scn.init.speed_range
+        where += [("init.speed_range", lo, ar.v_max), ("init.speed_range", hi, ar.v_max)]
+    for i, o in enumerate(scn.obstacles):
+        where += [(f"obstacles[{i}].x", o.x, ar.half_size), (f"obstacles[{i}].y", o.y, ar.half_size)]
+    for key, value, bound in where:
+        if abs(value) > bound:
+            raise ValueError(f"{key} = {value!r} is outside the arena's limit {bound!r} (arena.half_size, v_max, w_max)")
 
 
 def robot_count(layout: Layout) -> int:

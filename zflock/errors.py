@@ -13,8 +13,9 @@ class ProtocolError(ZflockError):
     """A wire message could not be decoded or failed validation (wrong run, NaN, bad id).
 
     ``reason`` is a short fixed word (``malformed``, ``invalid``, ``wrong_run``, ``non_finite``,
-    ``bad_id``, ``wrong_type``, ``id_mismatch``, ``bad_key``, ``inconsistent``) that nodes count
-    drops by; the message says what exactly was wrong.
+    ``bad_id``, ``wrong_type``, ``id_mismatch``, ``bad_key``, ``inconsistent``, ``too_large``;
+    ``zflock.nodes.plausibility`` adds ``implausible``, ``jump``, ``off_window``, ``two_senders``)
+    that nodes count drops by; the message says what exactly was wrong.
     """
 
     def __init__(self, message: str, reason: str = "invalid") -> None:

@@ -12,7 +12,9 @@ The one way in: every node builds one ``Intake`` at start-up and passes every sa
 ``Intake.take(key, payload)``. The key says which message type may arrive on it (``keys.parse``)
 and that type's own decoder is used; then the run, finiteness, ids and the key's robot id are
 checked. Anything else raises ``ProtocolError`` with a ``reason`` for the node to count and log,
-never to crash on.
+never to crash on. A payload longer than its kind can be (``payload_limit``) is refused as
+``too_large`` before any decoding. Physical plausibility (arena, speeds, a sender's consistency
+with its previous state, tick windows) is ``zflock.nodes.plausibility``, which needs the scenario.
 """
 
 from __future__ import annotations
@@ -205,13 +207,15 @@ def decode(dec: msgspec.json.Decoder, payload: bytes | bytearray | memoryview, *
     try:
         msg = dec.decode(payload)
     except msgspec.ValidationError as exc:
-        raise ProtocolError(f"invalid: {exc}", "invalid") from None
+        # msgspec refuses a number beyond a double's range (1e999, i.e. inf on the wire) itself
+        reason = "non_finite" if str(exc).startswith("Number out of range") else "invalid"
+        raise ProtocolError(f"{reason}: {exc}", reason) from None
     except msgspec.DecodeError as exc:
         raise ProtocolError(f"malformed: {exc}", "malformed") from None
     if msg.run != run:
         raise ProtocolError(f"wrong run {msg.run!r} (this run is {run!r})", "wrong_run")
     for name in _FLOAT_FIELDS[type(msg)]:
-        if not math.isfinite(getattr(msg, name)):  # JSON has no NaN, but 1e999 decodes to inf
+        if not math.isfinite(getattr(msg, name)):  # for decoders that carry inf and NaN (msgpack); JSON's 1e999 is caught above
             raise ProtocolError(f"non-finite {type(msg).__name__}.{name}", "non_finite")
     if robots is not None:
         rid = getattr(msg, "id", None)
@@ -253,27 +257,52 @@ def _check_spec(msg: RunSpec) -> None:
 _CHECKS = {Command: _check_cmd, Graph: _check_graph, RxLog: _check_rx, ProjectionAgents: _check_beta, RunSpec: _check_spec}
 
 
+BASE_PAYLOAD = 64 * 1024  # every message's fixed part fits many times over
+MAX_GRAPH_PAYLOAD = 256 << 20
+
+
+def payload_limit(kind: str, robots: int | None, obstacles: int = 0) -> int:
+    """The longest payload a message of ``kind`` can be in a run of ``robots`` robots [bytes].
+
+    Generous (a few times the longest honest message: ~25 B per id and tick in lists, ~260 B per
+    projection agent, per-sender drop counters in health) yet far below what makes a node copy,
+    parse or hold megabytes a stranger sent.
+    """
+    n = 10_000 if robots is None else robots
+    if kind == "graph":  # every directed edge: n (n - 1) at most
+        return min(BASE_PAYLOAD + 32 * n * n, MAX_GRAPH_PAYLOAD)
+    if kind == "beta":
+        return BASE_PAYLOAD + 512 * obstacles
+    if kind == "rx":  # realtime: several states per neighbour between two commands
+        return BASE_PAYLOAD + 256 * n
+    return BASE_PAYLOAD + 256 * n  # cmd and status lists, health counters, the scenario's explicit starts
+
+
 class Intake:
     """One node's way in for samples off Zenoh: a decoder per key kind, built once at start-up.
 
     ``take(key, payload)`` returns the message the key's kind carries, checked like ``decode``
-    plus: the key is of this run, and the robot id the key names is the message's ``id`` (a
-    health message's ``node`` is its key's). Raises ProtocolError; ``reason`` says which rule broke.
-    Not thread-safe (msgspec decoders are not): one Intake per thread that decodes.
+    plus: the payload is not longer than its kind can be (before decoding), the key is of this
+    run, and the robot id the key names is the message's ``id`` (a health message's ``node`` is
+    its key's). Raises ProtocolError; ``reason`` says which rule broke. Not thread-safe (msgspec
+    decoders are not): one Intake per thread that decodes.
     """
 
-    def __init__(self, run: str, robots: int | None = None) -> None:
+    def __init__(self, run: str, robots: int | None = None, obstacles: int = 0) -> None:
         self.run = keys.check_run(run)
         self.robots = robots
         self._decoders = {kind: decoder(t) for kind, t in KIND_TYPES.items()}
+        self.limits = {kind: payload_limit(kind, robots, obstacles) for kind in KIND_TYPES}
 
     def take(self, key: str, payload: bytes | bytearray | memoryview) -> Message:
         try:
             info = keys.parse(key)
         except ValueError as exc:
-            raise ProtocolError(str(exc), "bad_key") from None
+            raise ProtocolError(str(exc)[:200], "bad_key") from None
         if info.run != self.run:
-            raise ProtocolError(f"key {key!r} is not of run {self.run!r}", "wrong_run")
+            raise ProtocolError(f"key {key[:200]!r} is not of run {self.run!r}", "wrong_run")
+        if len(payload) > self.limits[info.kind]:
+            raise ProtocolError(f"{key}: {len(payload)} B, a {info.kind} message is at most {self.limits[info.kind]} B", "too_large")
         dec = self._decoders[info.kind]
         try:
             msg = decode(dec, payload, run=self.run, robots=self.robots)

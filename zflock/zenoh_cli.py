@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -52,6 +53,10 @@ def add_zenoh_arguments(
         help=f"endpoint to listen on, repeatable (default {', '.join(listen) if listen else 'none'})",
     )
     g.add_argument("-c", "--config", metavar="FILE", help="Zenoh JSON5 configuration file")
+    g.add_argument(
+        "--secure", metavar="DIR", type=Path,
+        help="a secured deployment (`zflock secure init DIR`): this node's credentials and the CA; tcp/ endpoints become tls/",
+    )
     ms = g.add_mutually_exclusive_group()
     ms.add_argument(
         "--multicast-scouting", dest="multicast_scouting", action="store_const", const=True, default=None,
@@ -64,8 +69,19 @@ def add_zenoh_arguments(
     parser.set_defaults(zenoh_default_connect=connect or [], zenoh_default_listen=listen or [])
 
 
-def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
-    """The session configuration from the flags of ``add_zenoh_arguments`` (see the module doc)."""
+def zenoh_config(args: argparse.Namespace, user: str | None = None) -> zenoh.Config:
+    """The session configuration from the flags of ``add_zenoh_arguments`` (see the module doc).
+
+    With ``--secure DIR`` the base is DIR/<user>.json5 (DIR/router.json5 in router mode): the
+    node's TLS and user/password settings from ``zflock secure init``; its endpoints use TLS.
+    """
+    secure: Path | None = getattr(args, "secure", None)
+    if secure is not None:
+        name = "router" if args.mode == "router" else user
+        path = secure / f"{name}.json5"
+        if name is None or not path.is_file():
+            raise ZenohConfigError(f"--secure {secure}: no credentials {path} for {name!r} (made by `zflock secure init`)")
+        args = argparse.Namespace(**{**vars(args), "config": str(path)})
     try:
         if args.config:
             conf = zenoh.Config.from_file(args.config)
@@ -79,6 +95,9 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
     _insert(conf, "mode", args.mode)
     connect = args.connect or args.zenoh_default_connect
     listen = args.listen or args.zenoh_default_listen
+    if secure is not None:  # a secured deployment speaks TLS only
+        connect = ["tls/" + e.removeprefix("tcp/") if e.startswith("tcp/") else e for e in connect]
+        listen = ["tls/" + e.removeprefix("tcp/") if e.startswith("tcp/") else e for e in listen]
     if connect:
         _insert(conf, "connect/endpoints", connect)
     if listen:
@@ -89,6 +108,16 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
         multicast = json.loads(conf.get_json("scouting/multicast/enabled")) is True
     _insert(conf, "scouting/multicast/enabled", multicast)
     return conf
+
+
+def beyond_loopback(endpoints: list[str]) -> list[str]:
+    """The endpoints (``tcp/HOST:PORT`` ...) that listen on more than this machine's loopback."""
+    out = []
+    for ep in endpoints:
+        host = ep.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]").split("#")[0]
+        if not (host.startswith("127.") or host in ("::1", "localhost")):
+            out.append(ep)
+    return out
 
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:

@@ -24,6 +24,8 @@ LYAPUNOV_POINTS = 600  # V1 needs U per edge, the costliest series: sampled more
 GIF_FRAMES = 100
 GIF_FPS = 10
 DPI = 110
+ZOOM_SHARE = 0.9  # the zoomed view ends a little after this share of the series' change has happened
+ZOOM_MIN_FRAC = 0.05  # ... and shows at least this fraction of the run
 
 
 def _pyplot():
@@ -82,20 +84,54 @@ def lyapunov_series(rp: Replay, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return v1, edges
 
 
+def zoom_window(t: np.ndarray, values: np.ndarray) -> float:
+    """End of the zoomed view: a little past the time by which ZOOM_SHARE of all the series' change
+    (summed |step|, columns of ``values``) has happened, and at least ZOOM_MIN_FRAC of the run."""
+    if t.size < 3:
+        return float(t[-1]) if t.size else 0.0
+    change = np.nansum(np.abs(np.diff(values, axis=0)), axis=1)
+    total = float(change.sum())
+    end = float(t[-1])
+    if total <= 0:
+        return end
+    k = int(np.searchsorted(np.cumsum(change), ZOOM_SHARE * total)) + 1
+    return min(end, max(1.25 * float(t[min(k, t.size - 1)]), ZOOM_MIN_FRAC * end))
+
+
+def robot_colours(plt, fig, axes, n: int, robots: np.ndarray):
+    """One colour per robot id (viridis over 0..n-1) and a colour bar keyed by robot id."""
+    import matplotlib as mpl
+
+    cmap = plt.get_cmap("viridis")
+    norm = mpl.colors.Normalize(vmin=0, vmax=max(n - 1, 1))
+    bar = fig.colorbar(mpl.cm.ScalarMappable(norm=norm, cmap=cmap), ax=axes, pad=0.02, fraction=0.05)
+    bar.set_label("robot id")
+    if n <= 20:
+        bar.set_ticks(range(n))
+    return [cmap(norm(i)) for i in robots]
+
+
 def _per_robot(plt, rp: Replay, idx: np.ndarray, values: np.ndarray, ylabel: str, title: str, path: Path, ref: np.ndarray | None = None) -> Path:
+    """Per-robot series: the whole run on the left, zoomed to where they change on the right, a colour bar of robot ids."""
     t = seconds(rp)[idx]
     robots = _shown_robots(rp.n)
-    fig, ax = plt.subplots(figsize=(7, 4.2))
-    cmap = plt.get_cmap("viridis")
-    for c, i in enumerate(robots):
-        ax.plot(t, values[idx, i], lw=0.9, color=cmap(c / max(robots.size - 1, 1)))
+    series = values[idx][:, robots]
+    t_zoom = zoom_window(t, series)
+    fig, (full, zoom) = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True, layout="constrained")
+    colours = robot_colours(plt, fig, [full, zoom], rp.n, robots)
+    near = t <= t_zoom
+    for ax, sel in ((full, slice(None)), (zoom, near)):
+        for c in range(robots.size):
+            ax.plot(t[sel], series[sel, c], lw=0.9, color=colours[c])
+        if ref is not None:
+            ax.plot(t[sel], ref[idx][sel], "k--", lw=1.2, label=r"$\theta_r$")
+        ax.set_xlabel("t [s]")
+        ax.grid(alpha=0.3)
     if ref is not None:
-        ax.plot(t, ref[idx], "k--", lw=1.2, label=r"$\theta_r$")
-        ax.legend(loc="upper right")
+        zoom.legend(loc="upper right")
     shown = "" if robots.size == rp.n else f" ({robots.size} of {rp.n} robots)"
-    ax.set(xlabel="t [s]", ylabel=ylabel, title=title + shown)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
+    full.set(ylabel=ylabel, title=f"{title}{shown}: whole run")
+    zoom.set(title=f"first {t_zoom:.3g} s ({ZOOM_SHARE:.0%} of the change)")
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path
@@ -122,13 +158,13 @@ def _leader(rp: Replay) -> int:
 def trajectories(plt, rp: Replay, idx: np.ndarray, path: Path) -> Path:
     from matplotlib.collections import LineCollection
 
-    fig, ax = plt.subplots(figsize=(7, 7))
+    fig, ax = plt.subplots(figsize=(7.8, 7))
     for patch in _obstacle_patches(plt, rp):
         ax.add_patch(patch)
     robots = _shown_robots(rp.n)
-    cmap = plt.get_cmap("viridis")
+    colours = robot_colours(plt, fig, ax, rp.n, robots)
     for c, i in enumerate(robots):
-        ax.plot(rp.x[idx, i], rp.y[idx, i], lw=0.8, color=cmap(c / max(robots.size - 1, 1)), alpha=0.8)
+        ax.plot(rp.x[idx, i], rp.y[idx, i], lw=0.8, color=colours[c], alpha=0.8)
     k0, k1 = 0, rp.ticks.size - 1
     ax.plot(rp.x[k0], rp.y[k0], "o", ms=3, color="grey", label="start")
     ax.add_collection(LineCollection(_segments(rp, k1), colors="0.4", linewidths=0.8, label="final edges"))
@@ -169,6 +205,7 @@ def animation(plt, rp: Replay, path: Path, progress: bool = False) -> Path:
     colors = np.where(np.arange(rp.n) == _leader(rp), "#d62728", "#1f77b4")
     arrows = ax.quiver(np.zeros(rp.n), np.zeros(rp.n), np.ones(rp.n), np.zeros(rp.n), color=colors, scale=20, width=0.006)
     ax.set_aspect("equal")
+    ax.set(xlabel="x [m]", ylabel="y [m]")
     ax.grid(alpha=0.3)
     title = ax.set_title("")
     bar = tqdm(total=frames.size, disable=not progress, file=sys.stderr, desc="animation", unit="frame", dynamic_ncols=True)
@@ -231,8 +268,8 @@ def write_plots(a: Analysis, outdir: Path, *, progress: bool = False) -> list[Pa
         ),
         _per_robot(plt, rp, idx, rp.v, r"$v_i$ [m/s]", "linear speed", outdir / "linear_speed.png"),
         _per_robot(plt, rp, idx, rp.w, r"$\omega_i$ [rad/s]", "angular speed", outdir / "angular_speed.png"),
-        _per_robot(plt, rp, idx, rp.u, r"$u_i$", "speed control u (computed)", outdir / "u.png"),
-        _per_robot(plt, rp, idx, rp.tau, r"$\tau_i$", "steering control tau (computed)", outdir / "tau.png"),
+        _per_robot(plt, rp, idx, rp.u, r"$u_i$ [m/s$^2$]", "speed control u (computed)", outdir / "u.png"),
+        _per_robot(plt, rp, idx, rp.tau, r"$\tau_i$ [rad/s$^2$]", "steering control tau (computed)", outdir / "tau.png"),
         _series_figure(
             plt, outdir / "min_distance.png", "minimum distance among robots", "d_min [m]",
             [(t[idx], min_distance_series(a, idx), "d_min", "-")], (p.r0, f"r0 = {p.r0:g}"),
@@ -244,11 +281,11 @@ def write_plots(a: Analysis, outdir: Path, *, progress: bool = False) -> list[Pa
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
     ax1.plot(t[lidx], v1, lw=1.1)
     ax1.axhline(p.U_M, color="k", ls="--", lw=1, label=f"U_M = {p.U_M:g}")
-    ax1.set(ylabel="V1", title="Lyapunov energy V1 and graph edges")
+    ax1.set(ylabel=r"V1 [m$^2$/s$^2$]", title="Lyapunov energy V1 and graph edges")
     ax1.legend(loc="best", fontsize=8)
     ax1.grid(alpha=0.3)
     ax2.step(t[lidx], edges, where="post", lw=1.1, color="#2ca02c")
-    ax2.set(xlabel="t [s]", ylabel="undirected edges")
+    ax2.set(xlabel="t [s]", ylabel="undirected edges [count]")
     ax2.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(outdir / "lyapunov.png", dpi=DPI)
@@ -287,13 +324,13 @@ def compare_plots(a: Analysis, b: Analysis, outdir: Path) -> list[Path]:
 
     r0 = a.replay.scn.params.r0
     return [
-        _series_figure(plt, outdir / "compare_heading.png", "max heading error |wrap(theta_i - theta_r)|", "rad",
+        _series_figure(plt, outdir / "compare_heading.png", "max heading error |wrap(theta_i - theta_r)|", "error [rad]",
                        curves(lambda an, idx: _heading_error(an.replay)[idx]), (0.01, "0.01 rad"), log=True),
-        _series_figure(plt, outdir / "compare_speed.png", "speed spread max v - min v", "m/s",
+        _series_figure(plt, outdir / "compare_speed.png", "speed spread max v - min v", "spread [m/s]",
                        curves(lambda an, idx: _speed_spread(an.replay)[idx]), (0.01, "0.01"), log=True),
-        _series_figure(plt, outdir / "compare_min_distance.png", "minimum distance among robots", "m",
+        _series_figure(plt, outdir / "compare_min_distance.png", "minimum distance among robots", "d_min [m]",
                        curves(min_distance_series), (r0, f"r0 = {r0:g}")),
-        _series_figure(plt, outdir / "compare_lyapunov.png", "Lyapunov energy V1", "V1",
+        _series_figure(plt, outdir / "compare_lyapunov.png", "Lyapunov energy V1", r"V1 [m$^2$/s$^2$]",
                        curves(lambda an, idx: lyapunov_series(an.replay, idx)[0], LYAPUNOV_POINTS)),
     ]
 

@@ -66,7 +66,7 @@ def analyze(path: str | Path, *, progress: bool = False) -> Analysis:
     return Analysis(rp, g, pre, comm_stats(rp), d_min)
 
 
-def report(a: Analysis) -> str:
+def report(a: Analysis, verbose: bool = False) -> str:
     info = a.recording_info()
     lines = [f"{info['path']}: run {info['run']!r} ({info['mode']}), scenario {info['scenario']!r}, seed {info['seed']}"]
     if info["truncated"]:
@@ -93,11 +93,40 @@ def report(a: Analysis) -> str:
     lines.append(goals_table(a.goals, title=f"{info['scenario']} (seed {info['seed']})"))
     if a.comm is not None:
         lines.append(comm_table(a.comm))
-    for node, counters in sorted(a.replay.health.items()):
-        nonzero = {k: v for k, v in counters.items() if v}
-        if nonzero:
-            lines.append(f"health {node}: " + ", ".join(f"{k} {v}" for k, v in sorted(nonzero.items())))
+    lines += health_lines(a.replay.health, verbose)
     return "\n".join(lines)
+
+
+def _robot_id(node: str) -> int | None:
+    return int(node[5:]) if node.startswith("robot") and node[5:].isdigit() else None
+
+
+def health_lines(health: dict[str, dict[str, int]], verbose: bool = False) -> list[str]:
+    """The nodes' nonzero counters: one line per other node, robots folded into one line (sum, and
+    the robot with the most, or "each" when all have the same) unless ``verbose``, then one line
+    per robot in id order."""
+    def line(name: str, counters: dict[str, int]) -> str | None:
+        nonzero = {k: v for k, v in counters.items() if v}
+        return f"health {name}: " + ", ".join(f"{k} {v}" for k, v in sorted(nonzero.items())) if nonzero else None
+
+    robots = sorted((i, node) for node in health if (i := _robot_id(node)) is not None)
+    out = [line(node, c) for node, c in sorted(health.items()) if _robot_id(node) is None]
+    if verbose:
+        out += [line(node, health[node]) for _i, node in robots]
+    elif robots:
+        per: dict[str, list[tuple[int, str]]] = {}
+        for _i, node in robots:
+            for k, v in health[node].items():
+                per.setdefault(k, []).append((v, node))
+        parts = []
+        for k, vals in sorted(per.items()):
+            total, (top, who) = sum(v for v, _ in vals), max(vals, key=lambda vn: vn[0])
+            if total:
+                same = len(vals) == len(robots) and all(v == top for v, _ in vals)
+                parts.append(f"{k} {total} ({'each' if same else 'max ' + who} {top})")
+        if parts:
+            out.append(f"health {len(robots)} robots (sum; -v for each): " + ", ".join(parts))
+    return [x for x in out if x]
 
 
 _COMPARED = ("t_heading_s", "t_speed_s", "d_min", "connected", "max_abs_u", "max_abs_tau", "bound_u", "bound_tau",

@@ -7,13 +7,14 @@ connects to it. Runs until SIGTERM/SIGINT.
 from __future__ import annotations
 
 import argparse
+import json
 import threading
 
 import zenoh
 
 from zflock.nodes import runner
 from zflock.nodes.runner import Node
-from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session
+from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, beyond_loopback, open_session
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -22,7 +23,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(conf: zenoh.Config, args: argparse.Namespace, node: Node) -> int:
     with open_session(conf) as session:
-        node.log.info("router %s listening on %s", session.zid(), conf.get_json("listen/endpoints"))
+        listen = json.loads(conf.get_json("listen/endpoints"))
+        node.log.info("router %s listening on %s", session.zid(), listen)
+        for ep in beyond_loopback(listen if isinstance(listen, list) else []):
+            node.log.warning(
+                "LISTENING BEYOND LOOPBACK on %s with no authentication: anyone who reaches it can read and put on "
+                "every run's keys (the plausibility checks hold, nothing else does; see SECURITY.md)", ep,
+            )
         idle = threading.Event()
         while not node.stop.requested:
             idle.wait(0.2)  # nothing to do but route: wake only to notice a stop

@@ -115,7 +115,11 @@ class Waker:
 
 
 class Drops:
-    """Counters of everything a node refused or survived, logged at most once a second per reason."""
+    """Counters of everything a node refused or survived, logged at most once a second per reason.
+
+    With a ``sender`` (the robot id a refused message claims) it is also counted as
+    ``<reason>.robot<sender>``: per reason and per sender, in the node's health counters.
+    """
 
     def __init__(self, log: logging.Logger, interval_s: float = 1.0) -> None:
         self.log = log
@@ -124,9 +128,12 @@ class Drops:
         self._last_log: dict[str, float] = {}
         self._lock = threading.Lock()  # callbacks count from Zenoh's threads too
 
-    def count(self, reason: str, detail: str = "", n: int = 1) -> None:
+    def count(self, reason: str, detail: str = "", n: int = 1, sender: int | None = None) -> None:
         with self._lock:
             self.counters[reason] = c = self.counters.get(reason, 0) + n
+            if sender is not None:
+                per = f"{reason}.robot{sender}"
+                self.counters[per] = self.counters.get(per, 0) + n
             now = time.monotonic()
             due = now - self._last_log.get(reason, -1e9) >= self.interval_s
             if due:
@@ -169,7 +176,7 @@ def run(args: argparse.Namespace, name: str, main: Callable[[zenoh.Config, argpa
     """Run one node program: ``main(conf, args, node)``; a stop by signal is exit status 130."""
     log = setup_logging(name)
     node = Node(name, log, StopSignals(), Drops(log))
-    conf = zenoh_config(args)
+    conf = zenoh_config(args, name)  # with --secure: this node's credentials
     try:
         return int(main(conf, args, node) or 0)
     except Stopped:

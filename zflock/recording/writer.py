@@ -3,6 +3,17 @@
 Crash safety: chunks close at ``CHUNK_BYTES`` or ``FLUSH_INTERVAL_S`` of wall time, whichever
 comes first, and go to the OS at once (no Python buffer), so a SIGKILLed writer loses at most the
 open chunk: about half a second.
+
+Schemas are named ``zflock.<Message>`` (``foxglove.SceneUpdate`` for the scene). The data section
+carries its CRC-32 (``DataEnd``), chunks theirs.
+
+Log time: ``epoch_ns + t_ns``, never earlier than the previous message of its channel. In a
+distributed run a message can reach the recorder after a later one of its channel: a robot
+descheduled between its command and its ``rx`` log of tick k is overtaken by another robot's tick
+k+1 log, and ``health/*`` reports come whenever a node sends them. Such a message is logged when
+it arrived (the channel's latest log time; MCAP's log time is when a message was recorded), its
+own tick and ``t_ns`` are in the message, so every channel is in log-time order in the file and
+Foxglove plays it without jumps back.
 """
 
 from __future__ import annotations
@@ -20,11 +31,11 @@ import zflock
 from zflock import keys, protocol
 from zflock.errors import RecordingError
 from zflock.recording.runinfo import METADATA_NAME, SUMMARY_NAME, InvalidSample, RunInfo, invalid_topic, scene_topic
-from zflock.recording.scene import SCENE_HZ, SCENE_SCHEMA_NAME, SceneBuilder, scene_update_schema
+from zflock.recording.scene import SCENE_HZ, SCENE_SCHEMA_NAME, SceneBuilder, scene_update_schema_bytes
 
 CHUNK_BYTES = 256 * 1024  # uncompressed; ~0.4 s of a 15-robot realtime run (~4k msg/s, ~150 B)
 FLUSH_INTERVAL_S = 0.5  # wall: a chunk is closed and handed to the OS at least this often
-_SCENE_SCHEMA = scene_update_schema()  # built once: every Recorder registers the same one
+SCHEMA_PREFIX = "zflock."  # schema names: zflock.Odometry, zflock.Command, ...
 
 _SCHEMAS: dict[type, dict] = {}
 
@@ -59,6 +70,11 @@ def schema_for(t: type) -> dict:
     if s is None:
         s = _SCHEMAS[t] = _for_viewers(protocol.json_schema(t) if t in protocol.MESSAGE_TYPES else msgspec.json.schema(t))
     return s
+
+
+def schema_name(t: type) -> str:
+    """The MCAP schema name of a channel of messages of type ``t`` (namespaced, as Foxglove's are)."""
+    return SCHEMA_PREFIX + t.__name__
 
 
 class _OsFile:
@@ -129,7 +145,7 @@ class Recorder:
             self._file = _OsFile(self.path)
         except OSError as exc:
             raise RecordingError(f"cannot write {self.path}: {exc}") from exc
-        self._writer = Writer(self._file, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
+        self._writer = Writer(self._file, chunk_size=chunk_bytes, compression=CompressionType.ZSTD, enable_data_crcs=True)
         self._writer.start(profile="", library=f"zflock {zflock.__version__}")
         self._writer.add_metadata(METADATA_NAME, info.as_metadata())
         self._flush_interval_s = flush_interval_s
@@ -137,6 +153,7 @@ class Recorder:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
+        self._last_log: dict[int, int] = {}  # channel -> latest log time written
         self._topic_of_key: dict[str, str] = {}
         self._scene_topic = scene_topic(info.run)
         self._invalid_topic = invalid_topic(info.run)
@@ -145,31 +162,38 @@ class Recorder:
         self._local = threading.local()  # .inside: this thread is in write()
         self._close_pending = False
         self.counts: dict[str, int] = {}
+        self.late: dict[str, int] = {}  # per channel: messages logged later than their own time
         self.drops: dict[str, int] = {}
         self.closed = False
 
     # -- channels
-    def _schema_id(self, name: str, schema: dict) -> int:
+    def _schema_id(self, name: str, schema: dict | bytes) -> int:
         sid = self._schemas.get(name)
         if sid is None:
-            sid = self._writer.register_schema(name=name, encoding="jsonschema", data=msgspec.json.encode(schema))
+            data = schema if isinstance(schema, bytes) else msgspec.json.encode(schema)
+            sid = self._writer.register_schema(name=name, encoding="jsonschema", data=data)
             self._schemas[name] = sid
         return sid
 
-    def _channel_id(self, topic: str, schema_name: str, schema: dict) -> int:
+    def _channel_id(self, topic: str, schema_name: str, schema: dict | bytes) -> int:
         cid = self._channels.get(topic)
         if cid is None:
             cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=self._schema_id(schema_name, schema))
             self._channels[topic] = cid
             self._seq[cid] = 0
+            self._last_log[cid] = 0
         return cid
 
     # -- messages (call _add only under the lock)
-    def _add(self, topic: str, schema_name: str, schema: dict, payload: bytes, log_time_ns: int, publish_time_ns: int | None) -> None:
+    def _add(self, topic: str, schema_name: str, schema: dict | bytes, payload: bytes, log_time_ns: int, publish_time_ns: int | None) -> None:
         cid = self._channels.get(topic)
         if cid is None:
             cid = self._channel_id(topic, schema_name, schema)
         seq = self._seq[cid] = self._seq[cid] + 1
+        if log_time_ns < self._last_log[cid]:  # arrived after a later one: logged when it arrived
+            log_time_ns = self._last_log[cid]
+            self.late[topic] = self.late.get(topic, 0) + 1
+        self._last_log[cid] = log_time_ns
         pub = time.time_ns() if publish_time_ns is None else _clamp(publish_time_ns)
         self._writer.add_message(cid, log_time=log_time_ns, data=payload, publish_time=pub, sequence=seq)
         self.counts[topic] = self.counts.get(topic, 0) + 1
@@ -216,14 +240,14 @@ class Recorder:
         if not self._enter():
             return
         try:
-            self._add(topic, t.__name__, schema_for(t), data, log_ns, publish_time_ns)
+            self._add(topic, schema_name(t), schema_for(t), data, log_ns, publish_time_ns)
             if self._scene is not None:
                 if t is protocol.Odometry:
                     self._scene.odom(msg)
                 elif t is protocol.Graph:
                     scene = self._scene.graph(msg, log_ns)
                     if scene is not None:
-                        self._add(self._scene_topic, SCENE_SCHEMA_NAME, _SCENE_SCHEMA, _scene_encoder.encode(scene), log_ns, publish_time_ns)
+                        self._add(self._scene_topic, SCENE_SCHEMA_NAME, scene_update_schema_bytes(), _scene_encoder.encode(scene), log_ns, publish_time_ns)
         except OSError as exc:
             raise RecordingError(f"cannot write {self.path}: {exc}") from exc
         finally:
@@ -232,7 +256,7 @@ class Recorder:
     def write_invalid(self, key: str, error: str, payload: bytes, wall_ns: int) -> None:
         """Keep a sample that failed ``protocol.decode`` (raw bytes, the reason), on ``zflock/<run>/_invalid``."""
         rec = InvalidSample(key=key, error=error, payload=bytes(payload).decode("latin-1"), wall_ns=wall_ns)
-        self.write_raw(self._invalid_topic, "InvalidSample", schema_for(InvalidSample), msgspec.json.encode(rec), wall_ns, wall_ns)
+        self.write_raw(self._invalid_topic, schema_name(InvalidSample), schema_for(InvalidSample), msgspec.json.encode(rec), wall_ns, wall_ns)
 
     def count_drop(self, reason: str, n: int = 1) -> None:
         """Count samples the caller could not record (e.g. a full queue); written to the summary at close."""
@@ -256,12 +280,13 @@ class Recorder:
                 self._exit()
 
     def summary(self) -> dict[str, str]:
-        """The ``zflock.summary`` metadata: counts per channel, drops, invalid samples (JSON-valued)."""
+        """The ``zflock.summary`` metadata: counts per channel, drops, invalid samples, late messages per channel (JSON-valued)."""
         return {
             "messages": str(sum(self.counts.values())),
             "channels": msgspec.json.encode(self.counts).decode(),
             "drops": msgspec.json.encode(self.drops).decode(),
             "invalid": str(self.counts.get(self._invalid_topic, 0)),
+            "late": msgspec.json.encode(self.late).decode(),
             "closed_ns": str(time.time_ns()),
         }
 
