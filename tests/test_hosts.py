@@ -166,7 +166,10 @@ def test_lockstep_on_many_hosts_equals_sim(hosts, tmp_path, topology):
 @pytest.mark.slow
 @pytest.mark.netns
 @pytest.mark.timeout(1200)  # the 100 s study, 18 processes on 2 cores, then its analysis
-@pytest.mark.parametrize("topology", list(TOPOLOGIES))
+# Both topologies meet the goals at full length (~4.5 min each); CI's 45-minute budget runs the
+# meshed one, the harder case (every state crosses two routers); the default suite runs both
+# for 2 s against zflock sim. Both: ZFLOCK_ALL_TOPOLOGIES=1 python -m pytest -m slow tests/test_hosts.py
+@pytest.mark.parametrize("topology", list(TOPOLOGIES) if os.environ.get("ZFLOCK_ALL_TOPOLOGIES") else ["two-routers-meshed"])
 def test_the_paper_free_study_on_many_hosts_meets_its_goals(hosts, tmp_path, topology):
     from zflock.tools import analyze
 
