@@ -59,10 +59,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--drop-states", type=probability, default=0.0, metavar="P",
         help="fault injection: drop each received state message with probability P (seeded; default 0)",
     )
-    p.add_argument(
-        "--start-timeout", type=float, default=120.0, metavar="S",
-        help="without SCENARIO: give up if no world of the run answers within S wall seconds (default 120)",
-    )
+    spec.add_start_timeout(p)
     add_zenoh_arguments(p, connect=[DEFAULT_ROUTER])
 
 

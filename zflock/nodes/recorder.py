@@ -38,10 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", nargs="?", help="built-in name or TOML path for the metadata (default: ask the run's world)")
     p.add_argument("--run", required=True, type=run_id, help="run id")
     p.add_argument("--out", required=True, type=Path, help="MCAP file to write")
-    p.add_argument(
-        "--start-timeout", type=float, default=120.0, metavar="S",
-        help="without SCENARIO: give up if no world of the run answers within S wall seconds (default 120)",
-    )
+    spec.add_start_timeout(p)
     add_zenoh_arguments(p, connect=[DEFAULT_ROUTER])
 
 

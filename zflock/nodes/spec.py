@@ -9,6 +9,7 @@ body is. A node started before the world keeps asking (bounded by its timeout) u
 
 from __future__ import annotations
 
+import argparse
 import threading
 import time
 from collections.abc import Callable
@@ -23,6 +24,14 @@ from zflock.nodes.runner import Drops, Stopped, StopSignals
 
 ASK_EVERY_S = 0.2  # a node waiting for the world asks this often
 REPLY_TIMEOUT_S = 2.0  # one get's wait for the world's answer
+
+
+def add_start_timeout(p: argparse.ArgumentParser) -> None:
+    """``--start-timeout S`` of a node that may ``fetch`` its scenario (robot, recorder)."""
+    p.add_argument(
+        "--start-timeout", type=float, default=120.0, metavar="S",
+        help="without SCENARIO: give up if no world of the run answers within S wall seconds (default 120)",
+    )
 
 
 def start_of(state: State, i: int) -> protocol.Start:
