@@ -116,3 +116,78 @@ def test_node_rejects_bad_run_id_with_exit_2():
     r = zflock("world", "paper-free", "--run", "a/b", timeout=60)
     assert r.returncode == 2, f"rc={r.returncode} stderr={r.stderr}"
     assert "run id" in r.stderr, r.stderr
+
+
+# --------------------------------------------------------------------------- --secure DIR over -c BASE
+
+
+def _secure_deployment(tmp_path):
+    from zflock.tools.secure_cmd import init
+
+    d = tmp_path / "creds"
+    init(d, 2, [])
+    base = tmp_path / "base.json5"
+    # A base a node keeps under --secure: a query timeout, a lease, connect retries (finite here, so
+    # a refused client fails instead of retrying for ever as the compose demo's does).
+    base.write_text("// the node's own settings\n{ queries_default_timeout: 1234, transport: { link: { tx: { lease: 7000 } } },"
+                    " connect: { timeout_ms: 2500, exit_on_failure: true } }\n")
+    return d, base
+
+
+def test_secure_lays_the_credentials_over_the_base_config(tmp_path):
+    """-c BASE --secure DIR keeps BASE's settings and adds the node's TLS, user/password, the
+    router's access control, tls/ endpoints. Kills: --secure replacing -c (base settings lost),
+    another node's credentials, access control or tls/ conversion dropped, files not in DIR."""
+    d, base = _secure_deployment(tmp_path)
+    p = argparse.ArgumentParser()
+    add_zenoh_arguments(p, connect=["tcp/127.0.0.1:7447"])
+    conf = zenoh_config(p.parse_args(["-c", str(base), "--secure", str(d), "-e", "tcp/127.0.0.1:1"]), "robot1")
+    got = {k: _get(conf, k) for k in ("queries_default_timeout", "transport/link/tx/lease", "connect/timeout_ms", "connect/endpoints",
+                                      "transport/auth/usrpwd/user", "transport/link/tls/root_ca_certificate", "mode")}
+    want = {"queries_default_timeout": 1234, "transport/link/tx/lease": 7000, "connect/timeout_ms": 2500, "connect/endpoints": ["tls/127.0.0.1:1"],
+            "transport/auth/usrpwd/user": "robot1", "transport/link/tls/root_ca_certificate": str(d.resolve() / "ca.pem"), "mode": "client"}
+    assert got == want, f"-c {base.read_text()} --secure {d}"
+    router = _config(["-c", str(base), "-l", "tcp/127.0.0.1:2", "--secure", str(d)], mode="router", modes=("router",))
+    acl = _get(router, "access_control")
+    assert acl["enabled"] and acl["default_permission"] == "deny" and {s["id"] for s in acl["subjects"]} >= {"robot0-subject", "world-subject"}, acl
+    assert _get(router, "listen/endpoints") == ["tls/127.0.0.1:2"] and _get(router, "queries_default_timeout") == 1234
+    assert _get(router, "transport/auth/usrpwd/dictionary_file") == str(d.resolve() / "users.txt")
+    assert _get(router, "transport/link/tls/listen_certificate") == str(d.resolve() / "router.pem")
+    # Moved (as into a container's /secure): the files the credentials name are found in the new place.
+    moved = d.rename(tmp_path / "elsewhere")
+    conf = zenoh_config(p.parse_args(["-c", str(base), "--secure", str(moved)]), "robot0")
+    assert _get(conf, "transport/link/tls/root_ca_certificate") == str(moved / "ca.pem"), "a moved deployment's CA not found in it"
+    with pytest.raises(ZenohConfigError, match="robot7"):
+        zenoh_config(p.parse_args(["--secure", str(moved)]), "robot7")
+
+
+def test_a_secured_router_lets_in_a_credential_over_a_base_and_refuses_none(tmp_path):
+    """Real sessions on loopback: robot 0 (-c BASE --secure DIR) puts its command through the
+    secured router to the world, but not robot 1's; a client with the CA but no credential
+    cannot connect. Kills: an overlay that loses the password or the CA (no session), the
+    router's access control (robot 1's command arrives) or its authentication (the stranger in)."""
+    d, base = _secure_deployment(tmp_path)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router_conf = _config(["-l", endpoint, "--secure", str(d)], mode="router", modes=("router",))
+    p = argparse.ArgumentParser()
+    add_zenoh_arguments(p)
+    client = lambda user: zenoh_config(p.parse_args(["-c", str(base), "-e", endpoint, "--secure", str(d)]), user)  # noqa: E731
+    stranger = zenoh_config(p.parse_args(["-c", str(base), "-e", "tls/" + endpoint.removeprefix("tcp/")]))
+    stranger.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(d / "ca.pem")))
+    with zenoh.open(router_conf), zenoh.open(client("robot0")) as robot, zenoh.open(client("world")) as world:
+        sub = world.declare_subscriber("zflock/r/robot/*/cmd", zenoh.handlers.FifoChannel(64))
+        seen: list[str] = []
+        deadline = time.monotonic() + 5
+        while "zflock/r/robot/0/cmd" not in seen and time.monotonic() < deadline:  # the subscription reaches the router asynchronously
+            robot.put("zflock/r/robot/1/cmd", b"u")  # before its own on the same link: had it passed, it would be in first
+            robot.put("zflock/r/robot/0/cmd", b"u")
+            if (s := recv_within(sub, 0.2)) is not None:
+                seen.append(str(s.key_expr))
+        while (s := sub.try_recv()) is not None:
+            seen.append(str(s.key_expr))
+        assert "zflock/r/robot/0/cmd" in seen, f"robot0's command did not reach the world through the secured router at {endpoint}"
+        assert "zflock/r/robot/1/cmd" not in seen, f"robot0 put on robot 1's command key through the secured router: {seen}"
+        t0 = time.monotonic()
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(stranger).close()
+        assert time.monotonic() - t0 < 10, "a refused client must fail within its base's connect timeout"

@@ -19,7 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "analyze": ("zflock.tools.analyze", "goals, communication statistics and plots from a recording"),
     "scenarios": ("zflock.tools.scenarios_cmd", "list the built-in scenarios (or print one as TOML)"),
     "replay": ("zflock.tools.replay_cmd", "play a recording to Foxglove over WebSocket (live view)"),
-    "compose": ("zflock.tools.compose_cmd", "write the Docker Compose demo (docker/compose.yaml) for a scenario"),
+    "compose": ("zflock.tools.compose_cmd", "write the Docker Compose demo (docker/compose.yaml; --secure: docker/compose.secure.yaml) for a scenario"),
     "secure": ("zflock.tools.secure_cmd", "make a secured deployment: CA, certificates, credentials, router access control"),
     "attack": ("zflock.tools.attack_cmd", "replay the known attacks on real runs; print attack -> refused/detected/believed"),
     "world": ("zflock.world.node", "the world process: true state, clock, physics, obstacle agents"),

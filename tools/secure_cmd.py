@@ -13,8 +13,11 @@
   own odometry and agents and the world's status; the world only its keys; the recorder only
   subscribes; the launcher only follows the world's status.
 
-Nodes use it with ``--secure DIR`` (``zflock.zenoh_cli``): the node's ``<name>.json5`` is its
-base configuration, and endpoints are ``tls/...``.
+Nodes use it with ``--secure DIR`` (``zflock.zenoh_cli``): the secured settings of the node's
+``<name>.json5`` are laid over its base configuration (``-c``), and endpoints are ``tls/...``.
+Clients check the router's certificate against the host name they connect to: ``zflock run``
+uses 127.0.0.1; the compose demo (``zflock compose --secure DIR``) connects to ``router``, so
+make its deployment with ``--host router``.
 """
 
 from __future__ import annotations
@@ -77,6 +80,16 @@ def make_certificates(out: Path, hosts: list[str]) -> None:
     _write(out / "ca.key", _key_pem(ca_key))
     _write(out / "router.pem", cert.public_bytes(serialization.Encoding.PEM))
     _write(out / "router.key", _key_pem(key))
+
+
+def certificate_hosts(pem: Path) -> list[str]:
+    """The host names and addresses a certificate is valid for (its subject alternative names)."""
+    try:
+        cert = x509.load_pem_x509_certificate(pem.read_bytes())
+        sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except (OSError, ValueError, x509.ExtensionNotFound) as exc:
+        raise ZflockError(f"{pem}: not a certificate with host names: {exc}") from None
+    return [*sans.get_values_for_type(x509.DNSName), *(str(a) for a in sans.get_values_for_type(x509.IPAddress))]
 
 
 def _write(path: Path, data: bytes | str) -> None:
@@ -177,7 +190,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("action", choices=["init"], help="init: make the CA, certificates, credentials and configurations")
     p.add_argument("dir", type=Path, metavar="DIR", help="where (made private: mode 0700)")
     p.add_argument("--robots", type=int, default=15, metavar="N", help="one credential per robot 0..N-1 (default 15)")
-    p.add_argument("--host", action="append", default=[], metavar="NAME", help="another name or address of the router (repeatable)")
+    p.add_argument("--host", action="append", default=[], metavar="NAME",
+                   help="another name or address the router's certificate is valid for, beside 127.0.0.1 and localhost "
+                        "(repeatable; `--host router` for `zflock compose --secure`)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -9,6 +9,15 @@ interface, which a flock on one machine (or on a test loopback) must not do. ``-
 turns it on, so does a configuration file that sets ``scouting/multicast/enabled`` itself;
 ``--no-multicast-scouting`` is accepted as in the Zenoh tools and wins over a file.
 
+``--secure DIR`` (a deployment made by ``zflock secure init``) lays the node's secured settings
+over that base: TLS (``transport/link/tls``), user/password (``transport/auth/usrpwd``), the
+router's ``access_control`` and any endpoints of DIR/<node>.json5, so a node keeps its own
+settings (the compose demo's connect retries) and gains its credentials; then every ``tcp/``
+endpoint becomes ``tls/``. A file those settings name (certificate, key, password dictionary)
+is relative to DIR, and one that is not where it is named is taken from DIR by its file name:
+a deployment folder can move, or be mounted into a container at another path (``zflock compose
+--secure``).
+
 The plumbing every node process shares (signals, drops, wake-ups, the run's skeleton) is in
 ``zflock.nodes.runner``.
 """
@@ -55,7 +64,7 @@ def add_zenoh_arguments(
     g.add_argument("-c", "--config", metavar="FILE", help="Zenoh JSON5 configuration file")
     g.add_argument(
         "--secure", metavar="DIR", type=Path,
-        help="a secured deployment (`zflock secure init DIR`): this node's credentials and the CA; tcp/ endpoints become tls/",
+        help="a secured deployment (`zflock secure init DIR`): this node's TLS, credentials and access control laid over the base; tcp/ endpoints become tls/",
     )
     ms = g.add_mutually_exclusive_group()
     ms.add_argument(
@@ -72,16 +81,10 @@ def add_zenoh_arguments(
 def zenoh_config(args: argparse.Namespace, user: str | None = None) -> zenoh.Config:
     """The session configuration from the flags of ``add_zenoh_arguments`` (see the module doc).
 
-    With ``--secure DIR`` the base is DIR/<user>.json5 (DIR/router.json5 in router mode): the
-    node's TLS and user/password settings from ``zflock secure init``; its endpoints use TLS.
+    With ``--secure DIR`` the secured settings of DIR/<user>.json5 (DIR/router.json5 in router
+    mode) are laid over the base, and its endpoints use TLS.
     """
     secure: Path | None = getattr(args, "secure", None)
-    if secure is not None:
-        name = "router" if args.mode == "router" else user
-        path = secure / f"{name}.json5"
-        if name is None or not path.is_file():
-            raise ZenohConfigError(f"--secure {secure}: no credentials {path} for {name!r} (made by `zflock secure init`)")
-        args = argparse.Namespace(**{**vars(args), "config": str(path)})
     try:
         if args.config:
             conf = zenoh.Config.from_file(args.config)
@@ -92,22 +95,79 @@ def zenoh_config(args: argparse.Namespace, user: str | None = None) -> zenoh.Con
     except zenoh.ZError as exc:
         src = args.config or f"${zenoh.Config.DEFAULT_CONFIG_PATH_ENV}={os.environ.get(zenoh.Config.DEFAULT_CONFIG_PATH_ENV)}"
         raise ZenohConfigError(f"Zenoh configuration {src}: {exc}") from None
+    if secure is not None:
+        for key, value in secure_settings(secure, "router" if args.mode == "router" else user).items():
+            _insert(conf, key, value)
     _insert(conf, "mode", args.mode)
     connect = args.connect or args.zenoh_default_connect
     listen = args.listen or args.zenoh_default_listen
-    if secure is not None:  # a secured deployment speaks TLS only
-        connect = ["tls/" + e.removeprefix("tcp/") if e.startswith("tcp/") else e for e in connect]
-        listen = ["tls/" + e.removeprefix("tcp/") if e.startswith("tcp/") else e for e in listen]
     if connect:
         _insert(conf, "connect/endpoints", connect)
     if listen:
         _insert(conf, "listen/endpoints", listen)
+    if secure is not None:  # a secured deployment speaks TLS only, whichever source named the endpoint
+        for key in ("connect/endpoints", "listen/endpoints"):
+            was = json.loads(conf.get_json(key))
+            if (now := _tls(was)) != was:
+                _insert(conf, key, now)
     multicast = args.multicast_scouting
     if multicast is None:
         # Off unless the configuration file itself turned it on.
         multicast = json.loads(conf.get_json("scouting/multicast/enabled")) is True
     _insert(conf, "scouting/multicast/enabled", multicast)
     return conf
+
+
+SECURED = ("transport/link/tls", "transport/auth/usrpwd")  # laid over the base setting by setting
+FILE_SETTINGS = frozenset({"root_ca_certificate", "listen_private_key", "listen_certificate", "connect_private_key",
+                           "connect_certificate", "dictionary_file"})
+
+
+def secure_settings(secure: Path, name: str | None) -> dict[str, Any]:
+    """The secured settings of ``secure``/<name>.json5, key path -> value, its files found in ``secure``.
+
+    Every non-null setting under ``SECURED``, the whole ``access_control`` if it is enabled, and
+    endpoints the file sets; Zenoh parses the file (JSON5), so its defaults (null) are "not set".
+    """
+    path = secure / f"{name}.json5"
+    if name is None or not path.is_file():
+        raise ZenohConfigError(f"--secure {secure}: no credentials {path} for {name!r} (made by `zflock secure init`)")
+    try:
+        sec = zenoh.Config.from_file(str(path))
+    except zenoh.ZError as exc:
+        raise ZenohConfigError(f"--secure {secure}: {path}: {exc}") from None
+    out: dict[str, Any] = {}
+    for section in SECURED:
+        for key, value in json.loads(sec.get_json(section)).items():
+            if value is not None:
+                out[f"{section}/{key}"] = str(secure_file(secure, value)) if key in FILE_SETTINGS else value
+    acl = json.loads(sec.get_json("access_control"))
+    if acl.get("enabled"):
+        out["access_control"] = acl
+    default = zenoh.Config()
+    for key in ("connect/endpoints", "listen/endpoints"):
+        if (value := json.loads(sec.get_json(key))) != json.loads(default.get_json(key)):
+            out[key] = value
+    return out
+
+
+def secure_file(secure: Path, named: str) -> Path:
+    """Where a file a secured configuration names is: relative to DIR, or in DIR by name if moved."""
+    p = Path(named)
+    if not p.is_absolute():
+        return secure / p
+    if not p.exists() and (secure / p.name).exists():
+        return secure / p.name
+    return p
+
+
+def _tls(endpoints: Any) -> Any:
+    """``endpoints`` (a list, or Zenoh's per-mode dict of lists) with ``tcp/`` made ``tls/``."""
+    if isinstance(endpoints, dict):
+        return {mode: _tls(v) for mode, v in endpoints.items()}
+    if isinstance(endpoints, list):
+        return ["tls/" + e.removeprefix("tcp/") if isinstance(e, str) and e.startswith("tcp/") else e for e in endpoints]
+    return endpoints
 
 
 def beyond_loopback(endpoints: list[str]) -> list[str]:

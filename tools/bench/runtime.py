@@ -11,6 +11,10 @@
 5. ``skeleton``: the same lockstep run through a law-free skeleton of the same shape
    (``bench.skeleton``), every figure as zflock / skeleton; ``capacity``: the largest flock
    meeting >= 99 % of control deadlines at 50 and 20 Hz, zflock and skeleton (``bench.capacity``).
+6. ``secure``: the cost of ``--secure`` (TLS, user/password, the router's access control): the
+   lockstep run of part 2 plain and secured, alternated ``--secure-repeat`` times in this one run,
+   ticks/s and CPU per tick side by side (a deployment made by ``zflock secure init`` in the
+   benchmark's folder; every node gets ``--secure DIR`` as ``zflock run --secure`` gives it).
 
 Everything runs through the same node programs and launcher process management as ``zflock run``.
 """
@@ -97,16 +101,22 @@ def _memory_kb(pid: int) -> tuple[int, int] | None:
     return vals.get("Rss", 0), vals.get("Pss", 0)
 
 
-def distributed(scn: Scenario, folder: Path, *, recorder: bool = True, timeout_s: float = 3600) -> dict:
-    """One run through router, (recorder,) world and robot processes; measurements while it runs."""
+def distributed(scn: Scenario, folder: Path, *, recorder: bool = True, timeout_s: float = 3600, secure: Path | None = None) -> dict:
+    """One run through router, (recorder,) world and robot processes; measurements while it runs.
+
+    ``secure``: a deployment of ``zflock secure init``, given to every node as ``zflock run`` does
+    (no ping-pong then: no credential may put on the benchmark's keys).
+    """
     launch = Launch(folder)
     path = folder / "scenario.toml"
     path.write_text(to_toml(scn))
     run = "bench"
     mcap = folder / "run.mcap"
+    flags = [] if secure is None else ["--secure", str(secure.resolve())]
+    rtts: list[float] = []
     try:
-        _router, endpoint = start_router(launch)
-        common = [str(path), "--run", run, "-e", endpoint]
+        _router, endpoint = start_router(launch, secure=flags)
+        common = [str(path), "--run", run, "-e", endpoint, *flags]
         if recorder:
             launch.start("recorder", ["record", *common, "--out", str(mcap)])
         robots = [launch.start(f"robot{i}", ["agent", *common, "--id", str(i)], robot=True) for i in range(scn.robots)]
@@ -131,8 +141,9 @@ def distributed(scn: Scenario, folder: Path, *, recorder: bool = True, timeout_s
         launch.wait(robots, 10)
         # After the run, through its router, in a spawned process: this one starts children with
         # preexec_fn, so it must never hold Zenoh's threads.
-        with multiprocessing.get_context("spawn").Pool(1) as pool:
-            rtts = pool.apply(ping_pong, (endpoint,))
+        if secure is None:
+            with multiprocessing.get_context("spawn").Pool(1) as pool:
+                rtts = pool.apply(ping_pong, (endpoint,))
     finally:
         launch.stop([c for c in launch.children if c.name != "router"])
         launch.stop([c for c in launch.children if c.name == "router"])
@@ -187,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--realtime-robots", type=int, default=50)
     ap.add_argument("--realtime-duration", type=float, default=20.0)
     ap.add_argument("--capacity-duration", type=float, default=10.0, help="simulated s of each capacity run (default 10)")
+    ap.add_argument("--secure-repeat", type=int, default=2, metavar="K", help="plain/--secure pairs of the secure part, alternated (default 2)")
     ap.add_argument("--parts", type=_parts, default=PARTS, metavar="P,P",
                     help=f"comma-separated parts to run, of {','.join(PARTS)} (default all)")
     args = ap.parse_args(argv)
@@ -208,6 +220,8 @@ def main(argv: list[str] | None = None) -> int:
         rows += _realtime(base, args.realtime_robots, args.realtime_duration)
     if "capacity" in args.parts:
         rows += capacity.capacity_rows(base, (50.0, 20.0), args.capacity_duration)
+    if "secure" in args.parts:
+        rows += _secure(free, base, args.secure_repeat)
 
     w = [max(len(r[i]) for r in rows) for i in range(3)]
     print(f"zflock runtime benchmark ({os.cpu_count()} cores, load before start {load0:.2f}); runs in {base}")
@@ -216,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-PARTS = ("lockstep", "skeleton", "levers", "realtime", "capacity")
+PARTS = ("lockstep", "skeleton", "levers", "realtime", "capacity", "secure")
 
 
 def _parts(text: str) -> tuple[str, ...]:
@@ -276,6 +290,30 @@ def _levers(free: Scenario, base: Path, duration: float) -> list[tuple[str, str,
         cpu = sum(r["cpu"].values()) / max(r["ticks"], 1) * 1e6
         rx_txt = f"states rx/robot/tick {np.mean(r['rx']):.1f}" if rec else ""
         rows.append((f"  lever: {label}, {r['ticks']} ticks", f"{r['ticks'] / r['wall_s']:.0f} ticks/s, {cpu:.0f} us CPU/tick", rx_txt))
+    return rows
+
+
+def _secure(free: Scenario, base: Path, repeat: int) -> list[tuple[str, str, str]]:
+    """The lockstep run plain and with ``--secure``, alternated so drifting load hits both alike."""
+    from zflock.tools.secure_cmd import init  # cryptography: only for this part
+
+    creds = base / "secure-deployment"
+    init(creds, free.robots, [])
+    rows: list[tuple[str, str, str]] = []
+    ratios = []
+    for k in range(max(repeat, 1)):
+        got = {}
+        for label, sec in (("plain", None), ("secure", creds)):
+            print(f"secure: paper-free, {free.robots} robots, {free.ticks} ticks, {label} ({k + 1}/{repeat}) ...", file=sys.stderr)
+            r = distributed(free, base / f"secure-{k}-{label}", secure=sec)
+            ticks = max(r["ticks"], 1)
+            got[label] = (r["ticks"] / r["wall_s"], sum(r["cpu"].values()) / ticks * 1e6, r["cpu"].get("router", 0.0) / ticks * 1e6)
+        (p_tps, p_cpu, p_router), (s_tps, s_cpu, s_router) = got["plain"], got["secure"]
+        ratios.append(s_tps / p_tps)
+        rows.append((f"lockstep paper-free, {free.robots} robots, {free.ticks} ticks, pair {k + 1}",
+                     f"plain {p_tps:.0f} ticks/s, {p_cpu:.0f} us CPU/tick (router {p_router:.0f})",
+                     f"--secure {s_tps:.0f} ticks/s, {s_cpu:.0f} us CPU/tick (router {s_router:.0f})"))
+    rows.append(("  --secure / plain ticks/s", f"median {statistics.median(ratios):.2f}x", f"pairs {', '.join(f'{x:.2f}' for x in ratios)}"))
     return rows
 
 

@@ -25,7 +25,8 @@ def main(conf: zenoh.Config, args: argparse.Namespace, node: Node) -> int:
     with open_session(conf) as session:
         listen = json.loads(conf.get_json("listen/endpoints"))
         node.log.info("router %s listening on %s", session.zid(), listen)
-        for ep in beyond_loopback(listen if isinstance(listen, list) else []):
+        secured = getattr(args, "secure", None) is not None  # TLS, passwords and access control: strangers are kept out
+        for ep in [] if secured else beyond_loopback(listen if isinstance(listen, list) else []):
             node.log.warning(
                 "LISTENING BEYOND LOOPBACK on %s with no authentication: anyone who reaches it can read and put on "
                 "every run's keys (the plausibility checks hold, nothing else does; see SECURITY.md)", ep,
