@@ -20,6 +20,17 @@ from zflock.agent import control
 from zflock.config import Scenario
 
 _by_id = operator.attrgetter("id")
+BRAKE_S = 0.5  # time constant of the robot's own braking command [simulated s]
+
+
+def braking(v: float, w: float, scn: Scenario) -> tuple[float, float]:
+    """The robot's command while its world is lost: u = -v / BRAKE_S, tau = -w / BRAKE_S, each
+    clipped to the actuator limits and the arena's cmd_max. Applied, it takes v and w to zero
+    exponentially (time constant BRAKE_S, never past zero); not the paper's law, a safe stop."""
+    lim, cap = scn.limits, scn.arena.cmd_max
+    u = max(-min(lim.u_max, cap), min(min(lim.u_max, cap), -v / BRAKE_S))
+    tau = max(-min(lim.tau_max, cap), min(min(lim.tau_max, cap), -w / BRAKE_S))
+    return u, tau
 
 
 class Decision(NamedTuple):

@@ -5,12 +5,20 @@ Anyone who reaches the router can put ``world/status`` "done" or "aborted", so a
 - "done" only if it is plausible for this run (``Plausible.status``: the run's tick count, a tick
   at its end) and the robot has itself had the run's last odometry (lockstep; realtime: within
   the stale window of it) — else it is a counted drop and the robot goes on;
-- "aborted", or the world's liveliness token going, only once the node has confirmed that no
-  world token is left (``confirm``; the world undeclares its token before it says aborted). A
-  stranger can put a status or undeclare a token of its own, but not remove the world's.
+- "aborted" only once the node has confirmed that no world token is left (``confirm``; the world
+  undeclares its token before it says aborted). A stranger can put a status or undeclare a token
+  of its own, but not remove the world's.
 
-No I/O: the node asks Zenoh and passes the answer in. ``status`` and ``world_gone`` run on Zenoh
-callback threads and only set plain attributes that the main loop reads.
+A lost world is waited out, not believed at once: the world's token gone (confirmed as above),
+or no odometry for a while (``silent``: a cut link, a frozen world), makes the robot *wait*
+(``waiting``) — braking in realtime — for up to ``runtime.run_timeout`` wall seconds. An
+odometry the robot accepts (``back``) ends the wait; only a wait that outlasts run_timeout ends
+the run ("world gone"). A stranger can therefore neither end a robot (it cannot remove the
+world's token) nor stall it for longer than run_timeout.
+
+No I/O, no clock: the node asks Zenoh and passes the answer and its monotonic time in.
+``status`` and ``world_gone`` run on Zenoh callback threads and only set plain attributes that
+the main loop reads.
 """
 
 from __future__ import annotations
@@ -21,6 +29,8 @@ from zflock.errors import ProtocolError
 from zflock.nodes.plausibility import Plausible
 from zflock.nodes.runner import Drops
 
+GONE = "world gone"
+
 
 class Ending:
     def __init__(self, scn: Scenario, drops: Drops) -> None:
@@ -28,8 +38,11 @@ class Ending:
         self.drops = drops
         window = round(scn.runtime.stale_after / self.plausible.dt) if scn.runtime.mode == "realtime" else 0
         self.last_odom = self.plausible.ticks - 1 - window  # a robot that saw "done" has had this odometry
+        self.run_timeout = scn.runtime.run_timeout
         self.finished = ""  # why the run ended for this robot ("" while it goes on)
         self.to_confirm = ""  # an end that waits for the world's token to be confirmed gone
+        self.lost_at: float | None = None  # when the world was found lost (monotonic s); None while it is there
+        self.waits = 0  # how many times the world was lost and waited for
 
     def status(self, msg: protocol.WorldStatus, own_tick: int) -> bool:
         """A status off the wire; True if the main loop should wake (an end, or one to confirm)."""
@@ -50,14 +63,35 @@ class Ending:
         return True
 
     def world_gone(self) -> None:
-        self.to_confirm = self.to_confirm or "world gone"
+        self.to_confirm = self.to_confirm or GONE
 
-    def confirm(self, world_present: bool) -> None:
+    def confirm(self, world_present: bool, now: float) -> None:
         """The node's answer to ``to_confirm``: is a world token still there?"""
         if not self.to_confirm:
             return
         if world_present:
             self.drops.count("status_unconfirmed", f"{self.to_confirm}, yet the world's token is there")
+        elif self.to_confirm == GONE:
+            self.lose(now)  # waited out, not believed at once: a partition heals, a world returns
         else:
             self.finished = self.finished or self.to_confirm
         self.to_confirm = ""
+
+    def lose(self, now: float) -> None:
+        """The world is lost (token confirmed gone, or silent): start waiting, if not already."""
+        if self.lost_at is None:
+            self.lost_at = now
+            self.waits += 1
+
+    @property
+    def waiting(self) -> bool:
+        return self.lost_at is not None
+
+    def back(self) -> None:
+        """An odometry was accepted: the world is there again."""
+        self.lost_at = None
+
+    def expire(self, now: float) -> None:
+        """Ends the run once the world has been lost for run_timeout."""
+        if self.lost_at is not None and now - self.lost_at >= self.run_timeout:
+            self.finished = self.finished or GONE

@@ -9,14 +9,14 @@ through the robot's ``Screen`` and hand the brain one state per neighbour; they 
 
 ``Screen``: a state the robot could not physically believe (outside the arena, too fast, a jump
 from the sender's previous state, a second sender for one id) is a counted drop, per reason and
-per sender (``zflock.nodes.plausibility``). ``Radio`` is the fault
-injection of a lossy link (``--drop-states P``), and ``RxLog`` what the robot reports of every
-state it took in. No I/O, no clock: the node passes the times in.
+per sender (``zflock.nodes.plausibility``). ``RxLog`` is what the robot reports of every state it
+took in. The radio's faults (``zflock.faults``, applied in ``agent.receive``) come before the
+inbox: a state reaches it as the radio delivers it, ``deliver``; in lockstep ``on_air`` first
+records that the radio has a sender's state (lost, held or passed), so nobody waits for it.
+No I/O, no clock: the node passes the times in.
 """
 
 from __future__ import annotations
-
-import random
 
 from zflock import protocol
 from zflock.config import Scenario
@@ -51,17 +51,6 @@ class Screen:
         return True
 
 
-class Radio:
-    """Independent loss of received states with probability ``p``, seeded per robot (reproducible)."""
-
-    def __init__(self, p: float, seed: int, robot: int) -> None:
-        self.p = p
-        self.rng = random.Random(f"zflock-drop:{seed}:{robot}")
-
-    def delivers(self) -> bool:
-        return not (self.p and self.rng.random() < self.p)
-
-
 class RxLog:
     """The states taken in since the last command: sender, its tick, age at receipt (wall ns)."""
 
@@ -83,13 +72,21 @@ class RxLog:
 
 class LockstepInbox:
     """States by tick, then sender. ``None`` marks a state that arrived and the radio lost: the
-    robot waiting for that sender's state knows not to wait for it any longer."""
+    robot waiting for that sender's state knows not to wait for it any longer.
+
+    A state the radio delivers late (tick < k - 1 at tick k: delayed, reordered) stands in for its
+    sender at the next command only, when that command has no tick k-1 state of it and the late
+    one is newer than any state of it a command used before (ARCHITECTURE.md, "Radio faults").
+    """
 
     def __init__(self, drops: Drops, screen: Screen) -> None:
         self.drops = drops
         self.screen = screen
         self.tick = 0  # the robot's current odometry tick
         self.by_tick: dict[int, dict[int, protocol.RobotState | None]] = {}
+        self.radio_has: dict[int, set[int]] = {}  # tick -> senders whose state of it the radio took
+        self.late: dict[int, protocol.RobotState] = {}  # sender -> newest late state since the last command
+        self.used: dict[int, int] = {}  # sender -> newest tick a command used (bounded by the senders)
 
     def add(self, msg: protocol.RobotState, delivered: bool) -> bool:
         """Hold ``msg`` (or, not ``delivered``, the fact of its loss); False if it was refused (counted)."""
@@ -107,20 +104,51 @@ class LockstepInbox:
         held[msg.id] = msg if delivered else None
         return True
 
+    def on_air(self, msg: protocol.RobotState) -> bool:
+        """The radio took ``msg`` (to lose, hold or pass on): nobody waits for it now; False if off its tick (counted)."""
+        if abs(msg.tick - self.tick) > 1:
+            self.drops.count("state_off_tick", f"robot {msg.id} tick {msg.tick} at tick {self.tick}", sender=msg.id)
+            return False
+        self.radio_has.setdefault(msg.tick, set()).add(msg.id)
+        return True
+
+    def deliver(self, msg: protocol.RobotState) -> bool:
+        """A state the radio hands over now (its tick is at most ours - 1): on time or late; False if refused."""
+        if msg.tick >= self.tick - 1:
+            old = self.by_tick.get(msg.tick, {}).get(msg.id)
+            if old is not None and _kinematics(old) == _kinematics(msg):
+                return True  # a duplicate: taken in, held once
+            return self.add(msg, True)
+        if not self.screen.state(msg):
+            return False
+        old = self.late.get(msg.id)
+        if old is None or msg.tick > old.tick:
+            self.late[msg.id] = msg
+        return True
+
     def heard(self, tick: int, senders: set[int]) -> bool:
         """Has a state (or its loss) of ``tick`` come in from every one of ``senders``?"""
-        return senders <= self.by_tick.get(tick, {}).keys()
+        return senders <= self.by_tick.get(tick, {}).keys() | self.radio_has.get(tick, set())
 
     def missing(self, tick: int, senders: set[int]) -> list[int]:
-        return sorted(senders - self.by_tick.get(tick, {}).keys())
+        return sorted(senders - self.by_tick.get(tick, {}).keys() - self.radio_has.get(tick, set()))
 
     def take(self, k: int) -> list[protocol.RobotState]:
-        """The tick k-1 states for the command of tick k (none at k = 0); older ones are stale drops."""
+        """The tick k-1 states for the command of tick k (none at k = 0), late ones standing in; older ones are stale drops."""
         held = self.by_tick.pop(k - 1, {}) if k > 0 else {}
         for t in [t for t in self.by_tick if t < k]:
             stale = self.by_tick.pop(t)
             self.drops.count("state_stale", f"{len(stale)} states of tick {t} at tick {k}", len(stale))
-        return [s for s in held.values() if s is not None]
+        for t in [t for t in self.radio_has if t < k]:
+            del self.radio_has[t]
+        late, self.late = self.late, {}
+        for j, s in late.items():
+            if held.get(j) is None and s.tick > self.used.get(j, -1):
+                held[j] = s
+        out = [s for s in held.values() if s is not None]
+        for s in out:
+            self.used[s.id] = s.tick
+        return out
 
 
 def _kinematics(s: protocol.RobotState) -> tuple[float, ...]:
@@ -148,6 +176,9 @@ class RealtimeInbox:
         if delivered and (old is None or msg.tick >= old.tick):
             self.latest[msg.id] = msg
         return True
+
+    def deliver(self, msg: protocol.RobotState) -> bool:
+        return self.add(msg, True)
 
     def take(self, t_ns: int) -> list[protocol.RobotState]:
         """The states young enough at ``t_ns``; the rest leave the table (which also bounds it)."""

@@ -7,40 +7,42 @@ world's ``status``. Out: its ``state`` (on its cell's key), ``cmd``, ``rx`` (the
 per tick), ``health``; liveliness token ``alive/robot/<id>``. Without a SCENARIO file it asks the
 world for the scenario and its start (``zflock.nodes.spec``): it needs nothing but the endpoint.
 
-Range limiting: it subscribes to ``state/<cx>/<cy>/*`` for the cells of ``keys.cells_in_range(x,
-y, R + subscribe_margin, cell_size)`` only, and re-subscribes (new cells first, the old ones
-drained, then undeclared) once it moved more than margin/2, so the router drops far robots' states.
-
+Its inputs — subscriptions limited to communication range, intake, inbox — are ``agent.receive``.
 Timing (ARCHITECTURE.md, "Information model"): in lockstep, on odometry tick k the robot
 publishes its state k, then decides from exactly the tick k-1 states, waiting (bounded) for a
 state from every robot that was within R + margin/4 of it a tick before, in case Zenoh has not
 delivered it yet. In realtime it runs its own control loop at control_hz (x time_scale per wall
 second) with the latest odometry and neighbour states younger than stale_after; a step finishing
-after the next release is a deadline miss.
+after the next release is a deadline miss. Tick 0's command uses the tick-0 states of exactly its
+G(0) neighbours (rule 1 on X_0, which it knows), waited for (bounded) likewise.
 
-Untrusted input: every sample goes through the ``Intake``, then states and odometry through the
-inbox's ``Screen`` (plausibility, consistency, two senders) and news of the end through
-``agent.ending``; each refusal is a counted drop. Fault injection (``--drop-states P``): each
-received state is dropped with probability P (seeded), as a lossy radio would (``injected_drop``).
+A lost world (its token confirmed gone, or no odometry for ``silent_s``) is waited out for
+``runtime.run_timeout`` wall seconds (``agent.ending``): realtime keeps its loop and commands
+``brain.braking`` (also whenever its odometry is older than the stale window); lockstep just
+waits. Rejoining, lockstep takes an odometry more than ODOM_AHEAD ticks ahead (the world went on
+without it, across a partition) only after REJOIN_GAP_S without any and while the world's token
+is there, and forgets its graph (``Brain.reset``) and expectations; odometry from the past is
+never taken. Health counts ``world_wait`` (waits begun), ``rejoins``, ``brake_steps``. Untrusted
+input is screened in ``agent.receive``, news of the end in ``agent.ending``: counted drops.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import threading
 import time
 
 import zenoh
 
 from zflock import keys, protocol
-from zflock.agent.brain import Brain
+from zflock.agent.brain import Brain, braking
 from zflock.agent.ending import Ending
-from zflock.agent.inbox import LockstepInbox, Radio, RealtimeInbox, RxLog, Screen
+from zflock.agent.receive import Receiver
 from zflock.config import Scenario, load_scenario
 from zflock.errors import ProtocolError, ScenarioError
-from zflock.layouts import initial_state
+from zflock.layouts import initial_neighbours_of, initial_state
 from zflock.nodes import runner, spec
-from zflock.nodes.plausibility import claimed_robot
 from zflock.nodes.runner import Node, Waker, probability, run_id, tick_congestion
 from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session
 
@@ -48,7 +50,9 @@ STATE_WAIT_S = 1.0  # lockstep: longest wait for an expected neighbour state (a 
 ODOM_AHEAD = 2  # lockstep: an odometry more ticks ahead of ours than this is no world's
 ASK_WORLD_S = 1.0  # confirming an end: the wait for the world's liveliness token
 HEALTH_EVERY_S = 1.0
-CHANNEL = 8192  # FifoChannel capacity: room for many ticks of states from one cell
+WAKE_EVERY_S = 0.5  # lockstep: the blocked loop wakes this often (a lost world's timeout, health)
+SILENT_S = 2.0  # realtime: no odometry this long [wall s] and the world counts as lost (at least the stale window)
+REJOIN_GAP_S = 2.0  # lockstep: an odometry beyond ODOM_AHEAD is a rejoin only after this long without any
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -76,20 +80,14 @@ class Robot:
         self.drops = node.drops
         self.log = node.log
         self.brain = Brain(rid, scn)
-        self.intake = protocol.Intake(run, scn.robots, len(scn.obstacles))
-        self.screen = Screen(scn, self.drops)  # physical plausibility of states and odometry
+        self.recv = Receiver(session, scn, rid, run, self.drops, drop_states)  # subscriptions, intake, inbox
         self.ending = Ending(scn, self.drops)  # which news of the run's end to believe
         rt = scn.runtime
         self.R = scn.params.R
         self.margin = rt.subscribe_margin
-        self.radius = self.R + rt.subscribe_margin
         self.cell_size = rt.cell_size
         self.realtime = rt.mode == "realtime"
-        self.radio = Radio(drop_states, scn.seed, rid)
-        self.rx = RxLog()
-        self.inbox: LockstepInbox | RealtimeInbox = (
-            RealtimeInbox(self.drops, self.screen, round(rt.stale_after * 1e9)) if self.realtime else LockstepInbox(self.drops, self.screen)
-        )
+        self.inbox = self.recv.inbox
         self.congestion = tick_congestion(rt.mode)
         remote = zenoh.Locality.REMOTE
         self.cmd_pub = session.declare_publisher(keys.cmd(run, rid), congestion_control=self.congestion, allowed_destination=remote)
@@ -97,23 +95,29 @@ class Robot:
         self.health_pub = session.declare_publisher(keys.health(run, f"robot{rid}"), allowed_destination=remote)
         self.state_pub: zenoh.Publisher | None = None
         self.state_cell: keys.Cell | None = None
-        self.odom_sub = session.declare_subscriber(keys.odom(run, rid), zenoh.handlers.FifoChannel(CHANNEL))
         self.waker = Waker(session, keys.odom(run, rid))
-        self.beta_sub = session.declare_subscriber(keys.beta(run, rid), zenoh.handlers.FifoChannel(CHANNEL))
-        self.cells: dict[keys.Cell, zenoh.Subscriber] = {}
-        self.cell_subs: list[zenoh.Subscriber] = []
-        self.sub_at: tuple[float, float] | None = None
         self.status_intake = protocol.Intake(run)  # the status callback's own: it runs on a Zenoh thread
         self.status_sub = session.declare_subscriber(keys.status(run), self.drops.guard(self._on_status, "status"))
         self.world_alive = session.liveliness().declare_subscriber(
             keys.alive_node(run, "world"), self.drops.guard(self._on_world_alive, "world_alive")
         )
-        self.counters: dict[str, int] = {"ticks": 0, "states_rx": 0, "resubscriptions": 0}
-        self.expected: set[int] = set()  # lockstep: whose tick k-1 state the next command waits for
-        self.betas: dict[int, list[protocol.ProjectionAgent]] = {}
+        self.counters: dict[str, int] = {"ticks": 0, "states_rx": 0, "rejoins": 0}
+        # Lockstep: whose tick k-1 state the next command waits for; the first (tick 0) waits for
+        # the tick-0 states of its G(0) neighbours, which X_0 tells.
+        self.expected: set[int] = initial_neighbours_of(scn, initial_state(scn), rid) if not self.realtime else set()
         self.tick = 0
         self.t_ns = 0
-        self.resubscribe(start.x, start.y)  # where we are, before telling the world we are alive
+        self.odom_at: float | None = None  # monotonic time of the last odometry taken
+        # Realtime: no odometry for the stale window [wall s] and we brake (the world refuses our
+        # commands by then anyway); for silent_s and the world counts as lost (lockstep: past the
+        # world's own wait for a slow robot), not for a hiccup of a loaded machine.
+        self.brake_after_s = rt.stale_after / rt.time_scale
+        self.silent_s = max(SILENT_S, self.brake_after_s) if self.realtime else rt.robot_timeout + STATE_WAIT_S
+        self._asked_at = -math.inf  # lockstep: when we last asked for the world's token to rejoin
+        self._stop_wakes = threading.Event()
+        if not self.realtime:
+            threading.Thread(target=self._wakes, daemon=True, name="wakes").start()
+        self.recv.resubscribe(start.x, start.y)  # where we are, before telling the world we are alive
         self.token = session.liveliness().declare_token(keys.alive_robot(run, rid))
 
     # -- world events (callback threads): set a flag, wake the main loop with an empty local odometry
@@ -131,34 +135,48 @@ class Robot:
             self.ending.world_gone()
             self.waker.wake()
 
+    def _wakes(self) -> None:
+        while not self._stop_wakes.wait(WAKE_EVERY_S):
+            try:
+                self.waker.wake()
+            except zenoh.ZError:  # the session went without close(): nothing left to wake
+                return
+
+    def world_present(self) -> bool:
+        """Main thread only: asks Zenoh whether the world's token is there (at most ASK_WORLD_S)."""
+        replies = self.s.liveliness().get(keys.alive_node(self.run, "world"), timeout=ASK_WORLD_S)
+        return any(r.ok is not None for r in replies)
+
     @property
     def finished(self) -> str:
-        """Why the run ended for this robot ("" while it goes on); an end that needs confirming is confirmed here."""
-        if self.ending.to_confirm:  # main thread only: asks Zenoh whether the world's token is still there
-            replies = self.s.liveliness().get(keys.alive_node(self.run, "world"), timeout=ASK_WORLD_S)
-            self.ending.confirm(any(r.ok is not None for r in replies))
+        """Why the run ended for this robot ("" while it goes on); an end that needs confirming is
+        confirmed here, and a lost world's wait is begun and timed out here."""
+        now = time.monotonic()
+        waiting = self.ending.waiting
+        if self.ending.to_confirm:
+            self.ending.confirm(self.world_present(), now)
+        if self.odom_at is not None and now - self.odom_at > self.silent_s:
+            self.ending.lose(now)
+        if self.ending.waiting and not waiting:
+            self.log.warning("world lost at tick %d: waiting up to %g s for it (run_timeout)", self.tick, self.ending.run_timeout)
+        self.ending.expire(now)
         return self.ending.finished
+
+    def heard_world(self, now: float, tick: int) -> None:
+        """An odometry (of ``tick``) was taken: the world is there (again)."""
+        if self.ending.waiting:
+            self.log.warning("world back at tick %d after %.1f s", tick, now - self.ending.lost_at)
+            self.ending.back()
+        self.odom_at = now
 
     def close(self) -> None:
         """Before the session closes: no callback may touch it any more."""
+        self._stop_wakes.set()
         self.waker.close()
         self.status_sub.undeclare()
         self.world_alive.undeclare()
 
-    # -- subscriptions
-    def resubscribe(self, x: float, y: float) -> None:
-        want = keys.cells_in_range(x, y, self.radius, self.cell_size)
-        for c in want - self.cells.keys():  # new ones first: no gap in coverage
-            # A ring drops the oldest when full: a flood on a cell costs states, never a stalled Zenoh thread.
-            self.cells[c] = self.s.declare_subscriber(keys.state_cell(self.run, c), zenoh.handlers.RingChannel(CHANNEL))
-        for c in self.cells.keys() - want:
-            sub = self.cells.pop(c)
-            self._drain(sub, time.time_ns())  # what it already holds is still valid
-            sub.undeclare()
-        self.cell_subs = list(self.cells.values())
-        self.sub_at = (x, y)
-        self.counters["resubscriptions"] += 1
-
+    # -- publish our state
     def follow(self, odom: protocol.Odometry) -> None:
         """Publish our state on our cell's key; re-subscribe once we moved margin/2."""
         cell = keys.cell_of(odom.x, odom.y, self.cell_size)
@@ -179,64 +197,8 @@ class Robot:
                 )
             )
         )
-        sx, sy = self.sub_at
-        if math.hypot(odom.x - sx, odom.y - sy) > self.margin / 2:
-            self.resubscribe(odom.x, odom.y)
-
-    # -- receive: every sample through the Intake, then into the inbox
-    def take_odom(self, sample: zenoh.Sample) -> protocol.Odometry | None:
-        payload = sample.payload.to_bytes()
-        if not payload:
-            return None  # our own wake-up
-        try:
-            msg = self.intake.take(str(sample.key_expr), payload)
-        except ProtocolError as exc:
-            self.drops.count(f"odom_{exc.reason}", str(exc))
-            return None
-        return msg if self.screen.odom(msg) else None
-
-    def drain_betas(self, tick: int) -> None:
-        while (sample := self.beta_sub.try_recv()) is not None:
-            try:
-                msg = self.intake.take(str(sample.key_expr), sample.payload.to_bytes())
-            except ProtocolError as exc:
-                self.drops.count(f"beta_{exc.reason}", str(exc))
-                continue
-            self.betas[msg.tick] = msg.agents
-        for t in [t for t in self.betas if t < tick]:
-            del self.betas[t]
-
-    def agents_for(self, odom: protocol.Odometry) -> list[protocol.ProjectionAgent]:
-        agents = self.betas.get(odom.tick, [])
-        if len(agents) != odom.beta_count:
-            self.drops.count("beta_missing", f"tick {odom.tick}: {len(agents)} agents, odometry says {odom.beta_count}")
-            return []
-        return agents
-
-    def _drain(self, sub: zenoh.Subscriber, now_ns: int) -> None:
-        take, inbox, me = self.intake.take, self.inbox, self.id
-        while (sample := sub.try_recv()) is not None:
-            key = str(sample.key_expr)
-            try:
-                msg = take(key, sample.payload.to_bytes())
-            except ProtocolError as exc:
-                self.drops.count(f"state_{exc.reason}", str(exc), sender=claimed_robot(key, self.scn.robots))
-                continue
-            if msg.id == me:  # our own id on another's key: never ours (we do not hear ourselves)
-                self.drops.count("state_own_id", key, sender=me)
-                continue
-            delivered = self.radio.delivers()
-            if not inbox.add(msg, delivered):  # off its tick, implausible, a jump, a second sender: counted there
-                continue
-            if delivered:  # an injected drop is a lost message: it stays out of the rx log, as on a lossy radio
-                self.rx.add(msg, now_ns)
-            else:
-                self.drops.count("injected_drop")
-
-    def drain_states(self) -> None:
-        now = time.time_ns()
-        for sub in self.cell_subs:
-            self._drain(sub, now)
+        if self.recv.moved_from_subscription(odom.x, odom.y):
+            self.recv.resubscribe(odom.x, odom.y)
 
     # -- brain and publish
     def command(self, odom: protocol.Odometry, neighbours: list[protocol.RobotState], agents: list, seq: int) -> None:
@@ -253,18 +215,28 @@ class Robot:
                 )
             )
         )
-        senders, ticks, ages = self.rx.flush()
+        senders, ticks, ages = self.recv.rx.flush()
         self.rx_pub.put(
             protocol.encode(protocol.RxLog(run=run, tick=k, t_ns=t_ns, id=rid, senders=senders, sender_ticks=ticks, age_ns=ages))
         )
         self.counters["states_rx"] += len(senders)
         self.counters["ticks"] += 1
 
+    def brake(self, odom: protocol.Odometry, seq: int) -> None:
+        """Realtime with the world lost: the braking command (``brain.braking``), no state, no law."""
+        u, tau = braking(odom.v, odom.w, self.scn)
+        cmd = protocol.Command(run=self.run, tick=odom.tick, t_ns=odom.t_ns, id=self.id, u=u, tau=tau, theta_ref=odom.theta, sent_ns=time.time_ns(), seq=seq)
+        self.cmd_pub.put(protocol.encode(cmd))
+        self.counters["brake_steps"] = self.counters.get("brake_steps", 0) + 1
+
+    def all_counters(self) -> dict[str, int]:
+        return {**self.counters, "resubscriptions": self.recv.resubscriptions, "world_wait": self.ending.waits}
+
     def health(self) -> None:
         msg = protocol.Health(
             run=self.run, tick=self.tick, t_ns=self.t_ns, node=f"robot{self.id}",
             counters={
-                **self.counters, "cells": len(self.cells), **self.drops.counters,
+                **self.all_counters(), "cells": len(self.recv.cells), **self.drops.counters,
                 # CPU so far [ms]: the whole process, and the main thread alone (the rest is Zenoh's threads)
                 "cpu_ms": round(time.process_time() * 1e3), "cpu_main_ms": round(time.thread_time() * 1e3),
             },
@@ -276,12 +248,17 @@ class Robot:
         k = odom.tick
         self.inbox.tick = k
         self.follow(odom)
-        self.drain_betas(k)
-        agents = self.agents_for(odom)
-        self.drain_states()
-        if k > 0 and self.expected:
-            self._await_expected(k - 1)
-        neighbours = self.inbox.take(k)
+        self.recv.drain_betas(k)
+        agents = self.recv.agents_for(odom)
+        self.recv.drain_states()
+        if k > 0 and self.counters["ticks"] == 0:
+            self.expected = set()  # a robot (re)started mid-run cannot have tick k-1 states to wait for
+        if self.expected:
+            self._await_expected(max(k - 1, 0))
+        if k == 0:  # the paper's start: the tick-0 states, kept in the inbox for tick 1's command too
+            neighbours = [s for s in self.inbox.by_tick.get(0, {}).values() if s is not None]
+        else:
+            neighbours = self.inbox.take(k)
         self.command(odom, neighbours, agents, seq=k)
         # Next tick's safety net: who was close enough that it cannot have left our cells by then.
         near = self.R + self.margin / 4
@@ -294,7 +271,7 @@ class Robot:
         self.counters["state_waits"] = self.counters.get("state_waits", 0) + 1
         while time.monotonic() < deadline:
             time.sleep(50e-6)  # bounded poll: a state already routed lands within microseconds
-            self.drain_states()
+            self.recv.drain_states()
             if self.inbox.heard(tick, self.expected):
                 return
         self.drops.count("state_wait_timeout", f"tick {tick}: no state from {self.inbox.missing(tick, self.expected)}")
@@ -302,19 +279,34 @@ class Robot:
     def run_lockstep(self, stop: runner.StopSignals) -> None:
         last_health = time.monotonic()
         while not self.finished:
-            sample = self.odom_sub.try_recv() or stop.recv(self.odom_sub)
-            odom = self.take_odom(sample)
-            if odom is None:
-                continue
-            if self.counters["ticks"] and not self.tick < odom.tick <= self.tick + ODOM_AHEAD:
-                self.drops.count("odom_stale" if odom.tick <= self.tick else "odom_off_window", f"tick {odom.tick} after {self.tick}")
-                continue
-            self.tick, self.t_ns = odom.tick, odom.t_ns
-            self.lockstep_tick(odom)
+            sample = self.recv.odom_sub.try_recv() or stop.recv(self.recv.odom_sub)  # woken every WAKE_EVERY_S
+            odom = self.recv.take_odom(sample)
             now = time.monotonic()
+            if odom is not None and self.lockstep_takes(odom, now):
+                self.tick, self.t_ns = odom.tick, odom.t_ns
+                self.lockstep_tick(odom)
+                now = time.monotonic()
             if now - last_health >= HEALTH_EVERY_S:
                 self.health()
                 last_health = now
+
+    def lockstep_takes(self, odom: protocol.Odometry, now: float) -> bool:
+        """Is ``odom`` the next tick (or a rejoin after a real gap)? Anything else is a counted drop."""
+        if not self.counters["ticks"] or self.tick < odom.tick <= self.tick + ODOM_AHEAD:
+            self.heard_world(now, odom.tick)
+            return True
+        gap = now - (self.odom_at if self.odom_at is not None else now)
+        if odom.tick > self.tick and gap > REJOIN_GAP_S and now - self._asked_at > ASK_WORLD_S:
+            self._asked_at = now  # one question per ASK_WORLD_S: a flood of far odometry cannot stall us
+            if self.world_present():
+                self.log.warning("rejoining at tick %d after tick %d (%.1f s without odometry)", odom.tick, self.tick, gap)
+                self.brain.reset()  # the graph and expectations of long ago are no one's now
+                self.expected = set()
+                self.counters["rejoins"] += 1
+                self.heard_world(now, odom.tick)
+                return True
+        self.drops.count("odom_stale" if odom.tick <= self.tick else "odom_off_window", f"tick {odom.tick} after {self.tick}")
+        return False
 
     def realtime_step(self, odom: protocol.Odometry, seq: int) -> None:
         self.tick, self.t_ns = odom.tick, odom.t_ns
@@ -322,9 +314,9 @@ class Robot:
         # A beacon every control step, even while the world's tick stands still (its warm-up
         # holds t = 0): on a lossy radio a state sent once per tick may never arrive.
         self.follow(odom)
-        self.drain_betas(odom.tick)
-        agents = self.agents_for(odom)
-        self.drain_states()
+        self.recv.drain_betas(odom.tick)
+        agents = self.recv.agents_for(odom)
+        self.recv.drain_states()
         self.command(odom, self.inbox.take(odom.t_ns), agents, seq=seq)
         self.counters["control_steps"] += 1
 
@@ -343,11 +335,22 @@ class Robot:
             if delay > 0:
                 time.sleep(delay)
             now = time.monotonic()
-            while (sample := self.odom_sub.try_recv()) is not None:
-                o = self.take_odom(sample)
+            while (sample := self.recv.odom_sub.try_recv()) is not None:
+                o = self.recv.take_odom(sample)
+                # The window widens with the time since our last odometry: after a gap the world's
+                # clock is further on (a healed partition), never behind.
                 if o is not None and (odom is None or odom.tick < o.tick <= odom.tick + ahead + rate * (now - odom_at)):
+                    if self.ending.waiting:  # back after a lost world: the old graph is no one's now
+                        self.brain.reset()
+                        self.counters["rejoins"] += 1
                     odom, odom_at = o, now
-            if odom is not None:
+                    self.heard_world(now, o.tick)
+                elif o is not None and o.tick == odom.tick and not self.ending.waiting:
+                    odom_at = self.odom_at = now  # the world re-sends a tick it holds (its warm-up): it is there
+            if odom is not None and (self.ending.waiting or now - odom_at > self.brake_after_s):
+                self.brake(odom, seq)
+                seq += 1
+            elif odom is not None:
                 self.realtime_step(odom, seq)
                 seq += 1
             release += period
@@ -377,13 +380,13 @@ def main(conf: zenoh.Config, args: argparse.Namespace, node: Node) -> int:
     with open_session(conf) as session:
         scn, start = scenario_and_start(session, args, node)
         robot = Robot(session, scn, args.id, args.run, node, start, args.drop_states)
-        node.log.info("robot %d of run %s (%s), %d cells", args.id, args.run, scn.runtime.mode, len(robot.cells))
+        node.log.info("robot %d of run %s (%s), %d cells", args.id, args.run, scn.runtime.mode, len(robot.recv.cells))
         try:
             (robot.run_realtime if robot.realtime else robot.run_lockstep)(node.stop)
         except runner.Stopped:
             pass
         code = 130 if node.stop.requested and not robot.finished else 0
-        node.log.info("exit at tick %d: %s; counters %s", robot.tick, robot.finished or "signal", {**robot.counters, **node.drops.counters})
+        node.log.info("exit at tick %d: %s; counters %s", robot.tick, robot.finished or "signal", {**robot.all_counters(), **node.drops.counters})
         robot.health()
         robot.close()
         return code

@@ -52,14 +52,11 @@ def run_brains(scn: Scenario, ticks: int) -> Reference:
     states, us, taus, nbs_all, obs_all = [], [], [], [], []
     for k in range(ticks):
         t_ns = round(k * scn.timing.dt * 1e9)
-        msgs_prev = (
-            []
-            if prev is None
-            else [
-                protocol.RobotState(run="r", tick=k - 1, t_ns=0, id=j, x=prev.x[j], y=prev.y[j], theta=prev.theta[j], v=prev.v[j], w=prev.w[j])
-                for j in range(n)
-            ]
-        )
+        src = prev if prev is not None else st  # tick 0: the tick-0 states, exchanged before the first command
+        msgs_prev = [
+            protocol.RobotState(run="r", tick=max(k - 1, 0), t_ns=0, id=j, x=src.x[j], y=src.y[j], theta=src.theta[j], v=src.v[j], w=src.w[j])
+            for j in range(n)
+        ]
         u = np.zeros(n)
         tau = np.zeros(n)
         nbs, obs = [], []

@@ -2,7 +2,8 @@
 
 Each attack gets a fresh lockstep ``zflock run --connect ROUTER`` (real router, world, recorder
 and robot processes) and ``zflock.tools.attack_cmd``'s outsider, bounded in messages and time.
-Properties: no run hangs (the launcher exits 0 within its timeout), the goals hold, the attack's
+Properties: no run hangs (the launcher exits 0 within its timeout), the goals hold (a robot the
+attack takes out is braked by the world and left out of the flock's goals while braked), the attack's
 messages are counted as refused or detected in the recorded health (never believed), and where
 the attack was wholly refused the lockstep run still equals ``zflock sim`` within 1e-9.
 
@@ -25,7 +26,7 @@ from zflock.tools import attack_cmd
 from zflock.tools.launcher import free_port
 
 # Wholly refused: the run is the one it would have been. Contained only (two senders' commands
-# held at zero, a robot killed): the goals hold, the trajectory differs.
+# not applied, a robot killed: braked): the goals hold, the trajectory differs.
 EXACT = {"forged-state", "absurd-values", "fake-status", "large-payloads", "flood"}
 
 
@@ -45,7 +46,9 @@ def _check(row: attack_cmd.Row, t_limit_s: float) -> None:
     assert row.rc == 0, f"{label}: the run did not end well"
     assert row.wall_s < t_limit_s, f"{label}: took {row.wall_s:.0f} s (a hang?)"
     assert row.outcome != "believed", f"{label}: nothing counted its messages"
-    assert row.attack.robot_lost or not row.goals_failed, f"{label}: goals {row.goals_failed}"
+    assert not row.goals_failed, f"{label}: goals {row.goals_failed}"
+    if row.attack.robot_lost:  # the robot taken out is braked, and nobody else
+        assert row.braked == (["14"] if row.attack.one_short else ["2"]), f"{label}: braked {row.braked}"
     assert row.sent > 0, label
     if row.attack.name in EXACT:
         assert row.sim_error is not None and row.sim_error <= 1e-9, f"{label}: a refused attack changed the run"
@@ -72,6 +75,8 @@ def test_a_ghost_token_does_not_hang_a_lockstep_run(router, tmp_path):
     t0 = time.monotonic()
     row = attack_cmd.run_attack(ghost, str(path), 3.0, tmp_path, endpoint, known)
     assert row.counted.get("robot_timeout") == 1, f"the ghost must time out exactly once: {row.markdown()}"
+    # Its body is braked from tick 0 on (it never commands); mutant killed: no brake for a robot never seen.
+    assert row.braked == ["14"], f"braked {row.braked}: {row.markdown()}"
     assert row.rc == 0 and time.monotonic() - t0 < 120, row.markdown()
     folder = next((tmp_path / "ghost-token").iterdir())
     world_log = (folder / "logs" / "world.log").read_text()

@@ -40,6 +40,16 @@ from zflock.layouts import circles_positions, initial_state
         ('[init]\nlayout = "explicit"\n[[init.robot]]\ny = 1.0', ["`x`", "$.init.robot[0]"]),
         ('[init]\nlayout = "explicit"\n[[init.robot]]\nx = 0.0\ny = nan', ["$.init.robot[0].y"]),
         ("[params\n", ["not valid TOML"]),
+        ("[faults]\nloss = 1.5", ["$.faults.loss", "<= 1"]),
+        ("[faults]\nduplicate = -0.1", ["$.faults.duplicate", ">= 0"]),
+        ("[faults]\nburst_p_bad_good = 0.0", ["$.faults.burst_p_bad_good", "> 0"]),
+        ("[faults]\ndelay_ticks = -1", ["$.faults.delay_ticks"]),
+        ("[faults]\ndelay_ticks = 100000", ["$.faults.delay_ticks", "<= 10000"]),
+        ("[faults]\ndelay = 3", ["delay", "$.faults"]),
+        ("[faults]\njitter_ms = nan", ["$.faults.jitter_ms"]),
+        ("[faults]\ndelay_ms = 50.0", ["faults.delay_ms", "faults.delay_ticks"]),  # lockstep counts ticks
+        ('[runtime]\nmode = "realtime"\n[faults]\njitter_ticks = 2', ["faults.jitter_ticks", "faults.jitter_ms"]),
+        ("[faults]\nsenders = [15]", ["faults.senders", "[15]"]),
     ],
 )
 def test_bad_scenarios_are_refused_naming_the_key(text, names):
@@ -164,3 +174,27 @@ def test_scenario_from_file(tmp_path):
     path.write_bytes(b"\xff\xfe not text")
     with pytest.raises(ScenarioError, match=str(path)):
         load_scenario(path)
+
+
+def test_no_faults_by_default_and_faults_round_trip():
+    """The paper's scenarios have a perfect radio and their TOML no [faults] table; a scenario with
+    one round-trips. Kills: a default Faults() written into every recording, a field lost on the way."""
+    for name in config.builtin_names():
+        scn = load_scenario(name)
+        assert scn.faults is None and "[faults]" not in to_toml(scn), name
+    text = "[faults]\nloss = 0.1\nburst_p_good_bad = 0.02\ndelay_ticks = 3\njitter_ticks = 1\nreorder = 0.05\nduplicate = 0.01\nsenders = [0, 2]\n"
+    scn = parse_scenario(text)
+    assert parse_scenario(to_toml(scn)) == scn and scn.faults.delay_ticks == 3 and scn.faults.senders == [0, 2]
+
+
+def test_fault_settings_from_the_command_line():
+    """``--fault KEY=VALUE`` sets [faults] keys, validated like a file. Kills: values taken as
+    strings, a setting replacing the whole table, an unknown key accepted."""
+    scn = config.with_faults(load_scenario("paper-free"), ["loss=0.3", "delay_ticks = 2", "receivers=[1, 3]"])
+    assert (scn.faults.loss, scn.faults.delay_ticks, scn.faults.receivers) == (0.3, 2, [1, 3])
+    again = config.with_faults(scn, ["duplicate=0.1"])
+    assert (again.faults.loss, again.faults.duplicate) == (0.3, 0.1), "a second setting kept the first"
+    assert config.with_faults(scn, []) is scn
+    for bad, needle in (["loss"], "KEY=VALUE"), (["loss=abc"], "TOML value"), (["lose=0.1"], "lose"), (["loss=2"], "$.faults.loss"):
+        with pytest.raises(ScenarioError, match=needle.replace("$", r"\$")):
+            config.with_faults(scn, bad)

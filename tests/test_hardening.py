@@ -233,10 +233,14 @@ def test_a_robot_ends_only_on_news_the_world_can_have_sent():
     assert not e.status(_status("done", 130, ticks=130), own_tick=129) and not e.finished, "another run's tick count"
     assert not e.status(_status("running", 120), own_tick=120)
     assert e.status(_status("aborted", 120), own_tick=120) and not e.finished and e.to_confirm
-    e.confirm(world_present=True)  # a stranger's abort: the world's token is still there
+    e.confirm(world_present=True, now=0.0)  # a stranger's abort: the world's token is still there
     assert not e.finished and drops.counters.get("status_unconfirmed") == 1, drops.counters
     e.world_gone()
-    e.confirm(world_present=False)
+    e.confirm(world_present=False, now=1.0)  # a world gone is waited out (run_timeout), not believed at once
+    assert e.waiting and not e.finished, (e.waiting, e.finished)
+    e.expire(1.0 + SCN.runtime.run_timeout * 0.99)
+    assert not e.finished, e.finished
+    e.expire(1.0 + SCN.runtime.run_timeout)
     assert e.finished == "world gone", e.finished
     e2 = Ending(SCN, drops)
     assert e2.status(_status("done", SCN.ticks), own_tick=SCN.ticks - 1) and e2.finished == "world done"

@@ -96,7 +96,7 @@ def test_robot_counts_hostile_states_and_keeps_working(peers):
         b.put(keys.state(RUN, cell, sender), payload)
 
     # The peers exchange subscriptions asynchronously: send the good state until it is in.
-    _until(lambda: 1 in robot.inbox.by_tick.get(0, {}), step=lambda: (put(good), robot.drain_states()), what="a first state")
+    _until(lambda: 1 in robot.inbox.by_tick.get(0, {}), step=lambda: (put(good), robot.recv.drain_states()), what="a first state")
     hostile = [  # (payload, key's robot id, expected drop reason)
         (b"garbage", 1, "state_malformed"),
         (b"{}", 1, "state_invalid"),
@@ -119,11 +119,11 @@ def test_robot_counts_hostile_states_and_keeps_working(peers):
     want: dict[str, int] = {}
     for *_, reason in hostile:
         want[reason] = want.get(reason, 0) + 1
-    _until(lambda: all(drops.counters.get(k, 0) >= n for k, n in want.items()), step=robot.drain_states,
+    _until(lambda: all(drops.counters.get(k, 0) >= n for k, n in want.items()), step=robot.recv.drain_states,
            what=f"drop counters {want}, have {drops.counters}")
     assert {k: drops.counters.get(k, 0) for k in want} == want, drops.counters
     put(protocol.encode(_state(1, 1, st)))
-    _until(lambda: 1 in robot.inbox.by_tick.get(1, {}), step=robot.drain_states, what="a valid state after the hostile ones")
+    _until(lambda: 1 in robot.inbox.by_tick.get(1, {}), step=robot.recv.drain_states, what="a valid state after the hostile ones")
 
 
 def test_lockstep_robot_uses_exactly_the_previous_ticks_states(peers):
@@ -141,10 +141,10 @@ def test_lockstep_robot_uses_exactly_the_previous_ticks_states(peers):
             b.put(keys.state(RUN, cell, i), protocol.encode(_state(i, tick, st)))
 
     robot.tick = robot.inbox.tick = 1
-    _until(lambda: robot.inbox.heard(0, set(senders)), step=lambda: (put_states(0), robot.drain_states()),
+    _until(lambda: robot.inbox.heard(0, set(senders)), step=lambda: (put_states(0), robot.recv.drain_states()),
            what="tick-0 states of robots 1..5")
     put_states(1)  # a neighbour already at tick 1: must wait for tick 2
-    _until(lambda: robot.inbox.heard(1, set(senders)), step=robot.drain_states, what="tick-1 states")
+    _until(lambda: robot.inbox.heard(1, set(senders)), step=robot.recv.drain_states, what="tick-1 states")
     odom = _odom(0, 1, st)
     robot.lockstep_tick(odom)
     cmd = _recv(cmds)
@@ -268,3 +268,38 @@ def test_the_scenario_service_answers_what_the_world_runs(peers):
     with pytest.raises(LaunchError, match="no world of run"):
         spec.fetch(b, "nobody-here", robot=0, timeout_s=0.5, stop=stop, drops=client_drops)
     assert time.monotonic() - t0 < 5, "fetch must give up at its timeout"
+
+
+def test_lockstep_robot_rejoins_ahead_only_after_a_real_gap_with_the_world_there(peers):
+    """A robot at tick 5 offered odometry of tick 500 (its world went on across a partition): refused
+    while odometry flowed a moment ago, refused without the world's token, never taken from the past;
+    taken once both hold, with the graph and expectations forgotten. Mutants killed: a jump taken
+    without a gap, without the world's token (a stranger's odometry), a past tick taken, Brain.reset
+    or the rejoin count left out."""
+    a, b = peers
+    scn = load_scenario("paper-free")
+    st = initial_state(scn)
+    robot, drops = _robot(a, scn)
+    robot.tick, robot.counters["ticks"] = 5, 6
+    robot.brain.edges, robot.brain.started, robot.expected = {1, 2}, True, {1, 2}
+    now = time.monotonic()
+    robot.odom_at = now - 0.1
+    assert robot.lockstep_takes(_odom(0, 6, st), now), "the next tick is always taken"
+    ahead = _odom(0, 500, st)
+    assert not robot.lockstep_takes(ahead, now), "no gap: a jump ahead is no world's"
+    robot.odom_at = now - 3.0  # > REJOIN_GAP_S without odometry
+    assert not robot.lockstep_takes(ahead, now), "a gap, but no world token: refused"
+    assert drops.counters["odom_off_window"] == 2, drops.counters
+    token = b.liveliness().declare_token(keys.alive_node(RUN, "world"))
+    try:
+        _until(robot.world_present, 5.0, what="the world's token seen by the robot")
+        robot._asked_at = -1e9  # one question a second: the last one was just now
+        assert not robot.lockstep_takes(_odom(0, 3, st), now), "odometry from the past is never taken"
+        assert drops.counters["odom_stale"] == 1, drops.counters
+        robot._asked_at = -1e9
+        assert robot.lockstep_takes(ahead, now), "a real gap with the world there: rejoin"
+    finally:
+        token.undeclare()
+    assert robot.counters["rejoins"] == 1 and robot.odom_at == now, robot.counters
+    assert (robot.brain.edges, robot.brain.started, robot.expected) == (set(), False, set()), "the old graph is no one's now"
+    robot.close()

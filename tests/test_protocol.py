@@ -528,3 +528,16 @@ def test_messages_of_refusals_say_what_was_inconsistent():
         with pytest.raises(ProtocolError) as info:
             protocol.decode(dec, msgspec.msgpack.encode(NON_FINITE[name]), run=RUN)
         assert str(info.value) == kind, info.value
+
+
+@pytest.mark.parametrize("literal", ["NaN", "Infinity", "-Infinity", "nan", "inf"])
+def test_json_cannot_carry_nan_or_infinity_literals(literal):
+    """Why the JSON path of ``decode`` skips the per-field finiteness loop: msgspec's JSON decoder
+    refuses these literals itself. If a msgspec upgrade accepted them, this fails (and the loop must
+    come back for JSON)."""
+    good = protocol.encode(_odom())
+    bad = good.replace(b'"x":', b'"x":' + literal.encode() + b',"_x":', 1)
+    assert bad != good, good
+    with pytest.raises(ProtocolError) as info:
+        protocol.Intake(RUN, robots=10).take(keys.odom(RUN, 0), bad)
+    assert info.value.reason in ("malformed", "non_finite"), f"x = {literal}: {info.value.reason} ({info.value})"

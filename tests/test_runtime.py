@@ -47,7 +47,7 @@ from zflock.config import (
     Scenario,
     load_scenario,
 )
-from zflock.layouts import initial_state
+from zflock.layouts import initial_neighbours_of, initial_state
 from zflock.nodes import spec
 from zflock.nodes.runner import Drops, Node, StopSignals
 from zflock.recording import open_recording
@@ -149,6 +149,11 @@ def test_lockstep_paper_free_equals_sim_and_repeats(tmp_path):
     short = load_scenario(path)
     runs = [zflock_run(path, tmp_path / f"out{i}")[1] for i in range(2)]
     check_equals_sim(short, runs, "paper-free 2 s")
+    # The paper's start: each robot's tick-0 command used the tick-0 states of its G(0) neighbours.
+    st0 = initial_state(short)
+    first = sorted((m.id, m.neighbours, m.neighbour_ticks) for m in messages(runs[0] / "run.mcap", keys.cmd("RUN", 0)) if m.tick == 0)
+    want = [(i, sorted(initial_neighbours_of(short, st0, i)), [0] * len(initial_neighbours_of(short, st0, i))) for i in range(short.robots)]
+    assert first == want, f"tick-0 commands (id, neighbours, their ticks): {first[:3]}..., G(0) gives {want[:3]}..."
 
 
 def test_lockstep_paper_obstacle_equals_sim(tmp_path):
@@ -410,6 +415,7 @@ def test_realtime_robot_counts_every_missed_control_period():
 
             def step(odom, seq):  # the robot's work, made slow on purpose for the first four
                 steps.append(time.monotonic())
+                s.put(keys.odom("rt", 0), protocol.encode(odom))  # a world holding its tick: fresh, else the robot brakes
                 robot.counters["control_steps"] += 1
                 if len(steps) <= 4:
                     time.sleep(0.25)

@@ -102,13 +102,14 @@ def test_equals_a_per_robot_brain_loop(brain_reference, tmp_path):
     assert used.max() > 0.3, f"the scenario should come near the per-robot u bound: at most {used.max():.3f} of it"
 
 
-def test_first_tick_has_no_edges_and_rule_one_starts_the_graph():
+def test_first_tick_uses_the_t0_states_by_rule_one_and_the_second_keeps_them():
+    """The paper's start: tick 0's edges are G(0) by rule 1 on the tick-0 states (exchanged before
+    the first command), not none; tick 1 goes on with hysteresis (rules 3-4) from them. Mutants
+    killed: tick 0 without edges (the old start), rule 1 re-applied at tick 1, edges unsorted."""
     scn = load_scenario("paper-free", seed=1)
     st0 = initial_state(scn)
     graphs = sim._Graphs(scn.robots, scn.params, sim.SKIN)
-    src, dst, _, _ = graphs.step(st0, None)
-    assert src.size == 0 and not graphs.started.any(), "at k = 0 nobody has heard from anybody"
-    src, dst, _, _ = graphs.step(st0, st0)
+    src, dst, (dx, _dy, r0), _ = graphs.step(st0, None)
     p = scn.params
     # Rule 1 exactly: the edges are every ordered pair with eps1 < r < R - eps2, no fewer, no more.
     # (``np.all`` over the edges alone passed a mutant that made no edges at all.)
@@ -116,8 +117,12 @@ def test_first_tick_has_no_edges_and_rule_one_starts_the_graph():
     r = np.hypot(st0.x[i] - st0.x[j], st0.y[i] - st0.y[j])
     rule1 = {(a, b) for a, b, d in zip(i.tolist(), j.tolist(), r) if p.eps1 < d < p.R - p.eps2}
     got = set(zip(src.tolist(), dst.tolist()))
-    assert len(rule1) > scn.robots and got == rule1, f"paper-free seed 1 tick 1: edges {sorted(got)[:10]}..., rule 1 gives {sorted(rule1)[:10]}..."
+    assert len(rule1) > scn.robots and got == rule1, f"paper-free seed 1 tick 0: edges {sorted(got)[:10]}..., rule 1 gives {sorted(rule1)[:10]}..."
+    assert np.array_equal(dx, st0.x[src] - st0.x[dst]), "tick 0's offsets are between tick-0 states"
     assert graphs.started.all()
+    # Tick 1 from X_0 again: hysteresis keeps every edge (r < R) and adds those with r < R - eps2 (here: none new).
+    src1, dst1, _, _ = graphs.step(st0, st0)
+    assert set(zip(src1.tolist(), dst1.tolist())) == rule1 | {(a, b) for a, b, d in zip(i.tolist(), j.tolist(), r) if d < p.R - p.eps2}
     assert np.all(np.diff(src * scn.robots + dst) > 0), "edges sorted by (owner, neighbour id)"
 
 
@@ -203,8 +208,8 @@ def assert_goals(g, scn, label):
         assert g.obstacle_contacts == 0 and g.obstacle_clearance > 0, f"{label}: obstacle clearance {g.obstacle_clearance}"
 
 
-GOLDEN_FREE = (13.37, 10.71, 2.66)  # paper-free seed 1: t_heading_s, t_speed_s, d_min to 2 places
-GOLDEN_OBSTACLE = (99.6, 121.5, 2.60, 0.28)  # paper-obstacle seed 1: the same to 1 place, and obstacle clearance
+GOLDEN_FREE = (13.39, 10.65, 2.66)  # paper-free seed 1 (tick 0 on G(0)): t_heading_s, t_speed_s, d_min to 2 places
+GOLDEN_OBSTACLE = (99.6, 121.2, 2.60, 0.29)  # paper-obstacle seed 1: the same to 1 place, and obstacle clearance
 
 
 def reference_goals(scn, brain_reference) -> tuple:
@@ -303,6 +308,8 @@ def test_recording_has_every_channel_ticks_times_robots(tmp_path):
             assert len(m.agents) == odom[k][i].beta_count and [a.obstacle for a in m.agents] == sorted(a.obstacle for a in m.agents)
             assert all(a.distance < scn.params.sensing_range for a in m.agents)
     cmd = by_tick(chans["robot/*/cmd"])
+    # Tick 0's commands used the tick-0 states: neighbour ticks 0, not -1.
+    assert all(c.neighbour_ticks == [0] * len(c.neighbours) for c in cmd[0].values()), [c.neighbour_ticks for c in cmd[0].values()]
     for k in range(1, ticks):
         for i in range(n):
             c, o = cmd[k][i], odom[k][i]

@@ -24,10 +24,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +55,7 @@ class Row:
     rc: int
     wall_s: float
     secure: bool = False
+    braked: list[str] = field(default_factory=list)  # robots the world braked (zflock analyze's braking)
 
     @property
     def outcome(self) -> str:
@@ -66,8 +68,8 @@ class Row:
     def markdown(self) -> str:
         counted = ", ".join(f"{k} {v}" for k, v in sorted(self.counted.items())) or "nothing"
         goals = "held" if not self.goals_failed else "FAILED: " + "; ".join(self.goals_failed)
-        if self.attack.robot_lost:
-            goals = "n/a: a robot is not running (its body coasts); the run went on"
+        if self.attack.robot_lost:  # its body braked to rest: out of the flock's goals, still in d_min
+            goals += f" (robot{'s' if len(self.braked) != 1 else ''} {', '.join(self.braked) or 'none'} braked)"
         same = "n/a" if self.sim_error is None else ("yes" if self.sim_error <= 1e-9 else f"no ({self.sim_error:.2g} m)")
         return f"| {self.attack.name} | {self.attack.what} | {self.sent} | **{self.outcome}** | {counted} | {goals} | {same} | {self.rc} | {self.wall_s:.0f} |"
 
@@ -183,7 +185,8 @@ def _row(att: Attack, scn: Scenario, folder: Path, stdout: bytes, sent: int, rc:
     mcap = mcaps[-1] if mcaps else None
     same = None if att.robot_lost or att.mode != "lockstep" or mcap is None else sim_error(mcap, scn)
     found = counted(mcap, att.reasons) if mcap else {}
-    return Row(att, sent, found, goals_failed(g) if g else ["no result"], same, rc, wall, secure)
+    braked = sorted(g.get("braking", {}).get("robots", {}), key=int)
+    return Row(att, sent, found, goals_failed(g) if g else ["no result"], same, rc, wall, secure, braked)
 
 
 def no_credentials(endpoint: str, secure: Path) -> str:
@@ -199,6 +202,20 @@ def no_credentials(endpoint: str, secure: Path) -> str:
     except zenoh.ZError as exc:
         what, outcome = f"cannot connect: {str(exc).split(' at ')[0]}", "refused (router)"
     return f"| no-credentials | a session with the CA but no user/password | 1 | **{outcome}** | {what} ({time.monotonic() - t0:.1f} s) | n/a | n/a | - | - |"
+
+
+def _wait_listening(endpoint: str, timeout_s: float) -> None:
+    """Until the router at ``endpoint`` (tcp/HOST:PORT) accepts TCP connections (bounded poll)."""
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            socket.create_connection((host, int(port)), timeout=0.5).close()
+            return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no router listening on {endpoint} after {timeout_s:g} s") from None
+            time.sleep(0.1)  # bounded poll of the listener
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -220,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
     router = subprocess.Popen([*CLI, "router", "-l", endpoint, *secure], stdout=subprocess.DEVNULL, stderr=open(args.out / "router.log", "wb"))
     rows = []
     try:
-        time.sleep(1.0)  # the router's listener; the first run retries its connect anyway
+        _wait_listening(endpoint, 60.0)  # a secured router on a loaded machine takes seconds
         known: set[str] = set()
         print(HEADER, flush=True)
         if args.secure:
@@ -232,7 +249,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         router.terminate()
         router.wait(10)
-    ok = all(r.outcome != "believed" and (r.attack.robot_lost or not r.goals_failed) and r.rc == 0 for r in rows)
+    ok = all(r.outcome != "believed" and not r.goals_failed and r.rc == 0 for r in rows)
     return 0 if ok else 1
 
 

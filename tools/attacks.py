@@ -30,8 +30,9 @@ class Attack:
     reasons: tuple[str, ...]  # counter names (suffixes) that say it was refused or detected
     fn: Callable[[Outsider], int]
     one_short: bool = False  # run with the last robot not started (the ghost takes its place), attack at once
-    # A robot that is not running (killed, never started) leaves its body coasting, and the
-    # analysis counts every body: flock goals cannot hold, whoever attacks. The run must go on.
+    # A robot is not running (killed, never started): the world brakes its body to rest and the
+    # analysis leaves it out of the flock's goals while braked (its body still counts in d_min).
+    # The run must go on and the rest of the flock meet its goals.
     robot_lost: bool = False
     mode: str = "lockstep"
 

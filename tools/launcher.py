@@ -35,13 +35,13 @@ import zenoh
 from tqdm import tqdm
 
 from zflock import keys, protocol
-from zflock.config import Scenario, load_scenario, to_toml
+from zflock.config import Scenario, load_scenario, to_toml, with_faults
 from zflock.errors import LaunchError, ProtocolError, ScenarioError
 from zflock.layouts import initial_state
 from zflock.nodes.runner import Stopped, StopSignals, probability
 from zflock.tools.cli import emit
 from zflock.tools.fits import BASE_RSS_MB, ROBOT_RSS_MB, check_memory, mem_available_mb  # noqa: F401 - re-exported
-from zflock.world.goals import check_precondition
+from zflock.world.goals import check_precondition, start_refusal
 from zflock.zenoh_cli import add_zenoh_arguments, open_session, zenoh_config
 
 # Above this the start check (all pairs within R) could take longer than the spawning it precedes.
@@ -68,9 +68,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--local-robots", type=int, metavar="K", help="start only robots 0..K-1 here (others join via --connect)")
     p.add_argument(
         "--drop-states", type=probability, default=0.0, metavar="P",
-        help="fault injection: every robot drops each received state message with probability P (seeded)",
+        help="fault injection: every robot drops each received state message with probability P (seeded; = --fault loss=P)",
     )
-    p.add_argument("--force", action="store_true", help="start even if the robots do not fit in this machine's available memory")
+    p.add_argument(
+        "--fault", action="append", default=[], metavar="KEY=VALUE",
+        help="a radio fault on the states robots receive, a key of the scenario's [faults] table (repeatable): "
+             "loss=0.3, burst_p_good_bad=0.05, delay_ticks=2, delay_ms=50, jitter_ms=20, reorder=0.1, duplicate=0.05, senders=[0]",
+    )
+    p.add_argument("--force", action="store_true",
+                   help="start even if the robots do not fit in this machine's available memory, or the start has a pair "
+                        "closer than r0 (outside the theorem; refused otherwise)")
     p.add_argument(
         "--secure", type=Path, metavar="DIR",
         help="a secured run (`zflock secure init DIR --robots N`): TLS, a credential per node, the router's access control",
@@ -79,7 +86,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def effective_scenario(args: argparse.Namespace) -> Scenario:
     """The scenario with the command line's overrides, validated like a file."""
-    return load_scenario(args.scenario, seed=args.seed, robots=args.robots, duration=args.duration, mode=args.mode)
+    scn = load_scenario(args.scenario, seed=args.seed, robots=args.robots, duration=args.duration, mode=args.mode)
+    # In the scenario, so every robot (local or joining) has them and the recording says what was injected.
+    return with_faults(scn, [*args.fault, *([f"loss={args.drop_states!r}"] if args.drop_states else [])])
 
 
 def free_port() -> int:
@@ -301,8 +310,12 @@ def preflight(args: argparse.Namespace, scn: Scenario) -> list[str]:
     if args.local_robots is not None and not 0 <= args.local_robots <= scn.robots:
         raise ScenarioError(f"--local-robots {args.local_robots}: must be in 0..{scn.robots}")
     check_memory(scn.robots if args.local_robots is None else args.local_robots, mem_available_mb(), args.force)
-    if scn.robots <= PRECONDITION_MAX_ROBOTS:  # outside the theorem: say so, run anyway
-        for warning in check_precondition(scn, initial_state(scn)).warnings:
+    if scn.robots <= PRECONDITION_MAX_ROBOTS:  # outside the theorem: say so, run anyway -- unless a pair is closer than r0
+        pre = check_precondition(scn, initial_state(scn))
+        refusal = start_refusal(pre)
+        if refusal and not args.force:
+            raise ScenarioError(refusal)
+        for warning in pre.warnings:
             print(f"zflock run: warning: {warning}", file=sys.stderr)
     if args.secure is None:
         return []
@@ -336,8 +349,7 @@ def run(args: argparse.Namespace) -> int:
         common = ["--run", run_id, "-e", endpoint, *secure]
         recorder = launch.start("recorder", ["record", *common, "--out", str(mcap)])
         local = scn.robots if args.local_robots is None else args.local_robots
-        drop = ["--drop-states", repr(args.drop_states)] if args.drop_states else []
-        robots = start_robots(launch, stop, local, ["agent", *common, *drop])
+        robots = start_robots(launch, stop, local, ["agent", *common])
         world = launch.start("world", ["world", str(scenario_path), *common])
         print(f"zflock run: {run_id}: {scn.name}, {scn.robots} robots, {scn.runtime.mode}, {scn.timing.duration:g} s -> {folder}", file=sys.stderr)
         if local < scn.robots:

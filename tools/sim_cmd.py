@@ -4,7 +4,12 @@ The recording (default ``runs/<scenario>-sim-<date>-<time>-<random>/run.mcap``) 
 graph and status channels a distributed run has, so ``zflock analyze`` reads both alike.
 ``--json`` prints one JSON object on stdout: the Goals keys at top level, plus ``precondition``,
 ``recording`` (null with ``--no-record``; else path, run, mode, scenario and seed, named as in
-``zflock analyze --json``), ``scenario``, ``seed``, ``wall_s`` and ``steps_per_s``.
+``zflock analyze --json``), ``scenario``, ``seed``, ``wall_s``, ``steps_per_s`` and ``interrupted``.
+
+A start with a pair closer than r0 is outside the theorem and refused (exit 2, the pair named)
+unless ``--force``. Ctrl-C (SIGINT) or SIGTERM stops the run after the tick under way: the goals
+of the ticks simulated so far are printed, said to be partial, the recording ends "aborted", and
+the exit status is 130.
 """
 
 from __future__ import annotations
@@ -17,9 +22,12 @@ import msgspec
 
 from zflock import config, keys
 from zflock.errors import ScenarioError
+from zflock.layouts import initial_state
+from zflock.nodes.runner import StopSignals
 from zflock.recording import Recorder, RunInfo
 from zflock.tools.cli import emit
 from zflock.world import goals as metrics
+from zflock.world.goals import check_precondition, start_refusal
 from zflock.world.sim import simulate
 
 
@@ -33,10 +41,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     out.add_argument("--no-record", action="store_true", help="do not write a recording")
     p.add_argument("--json", action="store_true", help="print one JSON object (goals and precondition) on stdout, nothing else")
     p.add_argument("--quiet", action="store_true", help="no progress bar (there is none unless stderr is a terminal)")
+    p.add_argument("--force", action="store_true", help="run a start outside the theorem that is refused otherwise (a pair closer than r0)")
 
 
 def run(args: argparse.Namespace) -> int:
     scn = config.load_scenario(args.scenario, seed=args.seed, robots=args.robots, duration=args.duration)
+    refusal = start_refusal(check_precondition(scn, initial_state(scn)))
+    if refusal and not args.force:
+        raise ScenarioError(refusal)
     run_id = keys.new_run_id(f"{scn.name}-sim")
     path: Path | None = None
     if not args.no_record:
@@ -47,12 +59,14 @@ def run(args: argparse.Namespace) -> int:
             raise ScenarioError(f"cannot create the run folder {folder}: {exc}") from exc
         path = folder / "run.mcap"
     progress = not (args.quiet or args.json) and sys.stderr.isatty()  # a bar in a log file is noise
+    stop = StopSignals()  # Ctrl-C ends the run between two ticks: the recording stays whole
     if path is None:
-        result = simulate(scn, run=run_id, progress=progress)
+        result = simulate(scn, run=run_id, progress=progress, stop=lambda: stop.requested)
     else:
         with Recorder(path, RunInfo.for_scenario(scn, run_id, "sim")) as rec:
-            result = simulate(scn, recorder=rec, run=run_id, progress=progress)
+            result = simulate(scn, recorder=rec, run=run_id, progress=progress, stop=lambda: stop.requested)
     goals = result.goals
+    code = 130 if result.interrupted else 0
     if args.json:
         doc = msgspec.to_builtins(goals)
         doc.update(
@@ -63,12 +77,15 @@ def run(args: argparse.Namespace) -> int:
             seed=scn.seed,
             wall_s=result.wall_s,
             steps_per_s=result.steps_per_s,
+            interrupted=result.interrupted,
         )
         emit(msgspec.json.encode(doc).decode())
-        return 0
+        return code
     lines = [metrics.goals_table(goals, title=f"{scn.name} (seed {scn.seed})"),
              f"simulated {goals.ticks} ticks in {result.wall_s:.2f} s ({result.steps_per_s:,.0f} steps/s)"]
+    if result.interrupted:
+        lines.append(f"interrupted after {goals.ticks} of {scn.ticks} ticks: the goals are those of the ticks simulated")
     if path is not None:
         lines.append(f"recorded to {path}")
     emit("\n".join(lines))
-    return 0
+    return code

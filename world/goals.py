@@ -8,8 +8,9 @@ Definitions (the keys of ``--json``):
 - ``t_speed_s``: time after which max v - min v stays < 0.01; same conventions.
 - ``d_min``: minimum pairwise distance over the run (goal: > r0).
 - ``connected``: G(0) of the paper's rule 1 is connected and so is every tick's graph from tick 1
-  on (at tick 0 no robot has heard from any other yet, so its command graph is empty by
-  construction, see ARCHITECTURE.md). Edges are the commands' directed N_i, taken undirected.
+  on (tick 0's command graph is G(0) itself, the t = 0 states being exchanged before the first
+  command, ARCHITECTURE.md; recordings made before that have an empty one). Edges are the
+  commands' directed N_i, taken undirected.
 - ``max_abs_u``/``max_abs_tau``: largest computed command (before actuator limits).
 - ``bound_u = (N - 1 + n_obstacles)(max|phi| + M1)`` and ``bound_tau = max|theta_r''| + M2 +
   2 pi k_theta`` (the paper's premise: headings and theta_r in [-pi, pi]; theta_r'' includes the
@@ -28,15 +29,18 @@ from zflock.agent import bounds, control
 from zflock.config import Scenario
 from zflock.layouts import State
 from zflock.world.neighbours import connected as graph_connected
-from zflock.world.neighbours import min_distance
+from zflock.world.neighbours import min_distance, pairs_within
 from zflock.world.tick import initial_graph
 
 HEADING_TOL_RAD = 0.01
+TOO_CLOSE_LISTED = 10
 SPEED_TOL = 0.01
 
 
 class Precondition(msgspec.Struct, kw_only=True):
-    """The theorem's start conditions: G(0) connected and V1(0) < U_M (paper's V1max form too)."""
+    """The theorem's start conditions: no pair closer than r0, G(0) connected and V1(0) < U_M
+    (paper's V1max form too). ``too_close``: the pairs (i, j, distance) closer than r0, closest
+    first (at most TOO_CLOSE_LISTED); a start with any is refused unless forced."""
 
     connected: bool
     edges: int
@@ -45,6 +49,7 @@ class Precondition(msgspec.Struct, kw_only=True):
     U_M: float
     ok: bool
     warnings: list[str] = []
+    too_close: list[tuple[int, int, float]] = []
 
 
 class Goals(msgspec.Struct, kw_only=True):
@@ -78,6 +83,14 @@ def check_precondition(scn: Scenario, state0: State) -> Precondition:
     v1_0 = bounds.lyapunov_v1(np.concatenate([r, r]), state0.v, p)
     v1max = bounds.v1_max(state0.v, p)
     warnings = []
+    close, n_close = _too_close(state0, p.r0)
+    if close:
+        a, b, d = close[0]
+        more = f" (and {n_close - 1} more pairs)" if n_close > 1 else ""
+        warnings.append(
+            f"robots {a} and {b} start {d:.3g} m apart, closer than r0 = {p.r0:g}{more}: outside the theorem "
+            "(V1 is not defined there; collision avoidance is not guaranteed)"
+        )
     if not conn:
         warnings.append("G(0) is not connected: the theorem's cohesion guarantee does not apply")
     if not v1_0 < p.U_M:
@@ -92,8 +105,23 @@ def check_precondition(scn: Scenario, state0: State) -> Precondition:
         if v1_0 > v1max - (n - 1) * (n - 2) / 2 * u_edge:
             warnings.append("V1(0) exceeds V1max - (N-1)(N-2)/2 U(R0 - eps2) (paper, eq. V10)")
     return Precondition(
-        connected=conn, edges=int(i.size), v1_0=v1_0, v1max=v1max, U_M=p.U_M, ok=not warnings, warnings=warnings
+        connected=conn, edges=int(i.size), v1_0=v1_0, v1max=v1max, U_M=p.U_M, ok=not warnings, warnings=warnings,
+        too_close=close,
     )
+
+
+def start_refusal(pre: Precondition) -> str:
+    """Why a start must not run unless forced ("" if it may): a pair closer than r0."""
+    if not pre.too_close:
+        return ""
+    return next(w for w in pre.warnings if w.startswith("robots ")) + "; refused (--force runs it anyway)"
+
+
+def _too_close(state0: State, r0: float) -> tuple[list[tuple[int, int, float]], int]:
+    """Pairs closer than r0 at the start, closest first (at most TOO_CLOSE_LISTED), and how many there are."""
+    i, j, r = pairs_within(state0.q, r0)
+    order = np.argsort(r, kind="stable")[:TOO_CLOSE_LISTED]
+    return [(int(i[k]), int(j[k]), float(r[k])) for k in order], int(r.size)
 
 
 class GoalTracker:

@@ -4,9 +4,10 @@ A liveliness token alone is not a robot: anyone who reaches the router can decla
 ``alive/robot/7`` (a ghost for a robot that is not running, or a second token for a real one
 that then dies). So the world's lockstep barrier waits for ``Members.waiting``: at tick 0 every
 token (they must all command tick 0), later only tokens that have commanded since they appeared;
-and a robot whose command has not come within ``runtime.robot_timeout`` is declared dead (its
-command held at zero, its id out of the status's ``alive``) until it commands again. No Zenoh
-here: the world node feeds it events and the time.
+and a robot whose command has not come within ``runtime.robot_timeout`` is declared dead (braked,
+its id out of the status's ``alive``) until it commands again. ``Braking`` follows who
+is braked for the log and the health counters. No Zenoh here: the world node feeds it events and
+the time.
 """
 
 from __future__ import annotations
@@ -92,6 +93,34 @@ class Members:
     def time_out(self, rids: set[int]) -> None:
         self.members -= rids
         self.timed_out |= rids
+
+
+BRAKE_LOG_S = 1.0  # log who starts or stops being braked at most this often (a racing hijacker toggles it every tick)
+
+
+@dataclass
+class Braking:
+    """The robots the world brakes (no fresh command, ``tick.world_commands``), as it changes."""
+
+    now: list[int] = field(default_factory=list)  # ascending, as of the last tick
+    logged: list[int] = field(default_factory=list)  # as last logged
+    log_at: float = -BRAKE_LOG_S
+
+    def update(self, braked: list[int], k: int, counters: dict[str, int], log: logging.Logger, t: float) -> None:
+        """Count tick ``k``'s braked robots (``braked_ticks``: robot-ticks; ``brakings``: stretches
+        begun) and log who starts or stops at most every BRAKE_LOG_S (``t``: monotonic s)."""
+        counters["braked_ticks"] = counters.get("braked_ticks", 0) + len(braked)
+        if braked != self.now:
+            counters["brakings"] = counters.get("brakings", 0) + len(set(braked) - set(self.now))
+            self.now = braked
+        if braked == self.logged or t - self.log_at < BRAKE_LOG_S:
+            return  # a change within BRAKE_LOG_S of the last line is logged once that has passed
+        on, off = sorted(set(braked) - set(self.logged)), sorted(set(self.logged) - set(braked))
+        if on:
+            log.warning("tick %d: robots %s have no fresh command: braked", k, on)
+        if off:
+            log.info("tick %d: robots %s command again: no longer braked", k, off)
+        self.logged, self.log_at = braked, t
 
 
 def barrier_take(

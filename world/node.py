@@ -12,8 +12,11 @@ its ``CommandGate`` too); a refused one is counted as ``cmd_<reason>``, per send
 
 A robot is a liveliness token (``keys.alive_robot``) that has commanded (``world.members``); one
 that dies (its token's DELETE arrives within milliseconds) or, in lockstep, sends no command
-within ``runtime.robot_timeout`` is dropped from the wait and its command held at zero; its body
-keeps moving and its odometry keeps being published, so a restarted process picks up there.
+within ``runtime.robot_timeout`` is dropped from the wait. A robot without a fresh command (none
+at this tick in lockstep; realtime: its latest older than ``runtime.stale_after``, the
+``CommandGate``'s window) is braked (``tick.world_commands``): its body comes to rest, the
+graph message lists it in ``braked``, and its odometry keeps being published, so a restarted
+process picks up there.
 
 Lockstep: tick 0 starts once every robot (and the recorder, unless ``--no-recorder``) is alive;
 then tick k+1 starts only when every live robot's command for tick k is in. The wait is a
@@ -30,7 +33,6 @@ import argparse
 import threading
 import time
 
-import numpy as np
 import zenoh
 
 from zflock import keys, protocol
@@ -41,7 +43,7 @@ from zflock.nodes import runner, spec
 from zflock.nodes.plausibility import CommandGate, Plausible, claimed_robot
 from zflock.nodes.runner import Node, Stopped, Waker, run_id, tick_congestion
 from zflock.world import tick
-from zflock.world.members import Liveness, Members, barrier_take
+from zflock.world.members import Braking, Liveness, Members, barrier_take
 from zflock.world.tick import tick_time_ns
 from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session
 
@@ -91,6 +93,7 @@ class World:
         self.obstacles = tick.Obstacles(scn)
         self.live = Liveness(self.n)
         self.members = Members()
+        self.braking = Braking()
         self.running = False
         self.last_cmds: dict[int, protocol.Command] = {}  # lockstep: applied at the last tick (to spot a second sender late)
         cc = tick_congestion(scn.runtime.mode)
@@ -186,7 +189,7 @@ class World:
             self.status("running")
 
     def _time_out(self, rids: set[int], k: int) -> None:
-        """Lockstep: no command within robot_timeout: dead (command held at zero) until it commands again."""
+        """Lockstep: no command within robot_timeout: dead (braked) until it commands again."""
         self.log.warning("tick %d: robots %s sent no command within %g s: declared dead", k, sorted(rids), self.robot_timeout)
         for i in rids:
             self.drops.count("robot_timeout", f"robot {i} at tick {k}", sender=i)
@@ -228,7 +231,7 @@ class World:
             self._set_tick(k)
             self._apply_liveness()
             self.publish_tick()
-            self._step(self._lockstep_commands(k))
+            self._step(self._lockstep_commands(k), k)  # every command of the barrier is tick k's
             self._tick_done()
 
     def _lockstep_commands(self, k: int) -> dict[int, protocol.Command]:
@@ -291,7 +294,7 @@ class World:
                 latest.pop(i, None)
             self.publish_tick()
             self._latest_commands(latest)
-            self._step(latest)
+            self._step(latest, k - self.gate.window)  # stale exactly when the gate would refuse it
             self._tick_done()
 
     def _latest_commands(self, latest: dict[int, protocol.Command]) -> None:
@@ -327,20 +330,13 @@ class World:
                 return
         self.drops.count("warm_up_timeout", f"robots {unheard()} had not heard all their neighbours")
 
-    def _step(self, cmds: dict[int, protocol.Command]) -> None:
-        """Graph of tick k from the commands, then limits and one RK4 step; absent robots get 0."""
-        n = self.n
-        u = np.zeros(n)
-        tau = np.zeros(n)
-        src: list[int] = []
-        dst: list[int] = []
-        for i in sorted(cmds):
-            c = cmds[i]
-            u[i], tau[i] = c.u, c.tau
-            src.extend([i] * len(c.neighbours))
-            dst.extend(c.neighbours)
-        self.graph_pub.put(protocol.encode(tick.graph_message(self.run, self.tick, self.t_ns, src, dst)))
-        self.state, self.applied = tick.step(self.state, u, tau, self.scn.limits, self.dt)
+    def _step(self, cmds: dict[int, protocol.Command], oldest: int) -> None:
+        """Graph of tick k from the commands of tick >= ``oldest``, the rest braked; then limits and one RK4 step."""
+        c = tick.world_commands(self.state, cmds, oldest, self.scn.limits, self.dt)
+        self.graph_pub.put(protocol.encode(tick.graph_message(self.run, self.tick, self.t_ns, c.src, c.dst, c.braked)))
+        if c.braked or self.braking.now or self.braking.logged:
+            self.braking.update(c.braked, self.tick, self.counters, self.log, time.monotonic())
+        self.state, self.applied = tick.step(self.state, c.u, c.tau, self.scn.limits, self.dt)
 
     def finish(self, state: str, reason: str = "") -> None:
         """Announce the end until the robots have gone (bounded), so that a late joiner hears it too;

@@ -50,3 +50,16 @@ def apply_limits(u: np.ndarray, tau: np.ndarray, u_max: float, tau_max: float) -
     u_out = np.clip(u_ok, -u_max, u_max)
     tau_out = np.clip(tau_ok, -tau_max, tau_max)
     return Clipped(u_out, tau_out, bad_u | (u_out != u_ok), bad_tau | (tau_out != tau_ok))
+
+
+def braking_commands(v: np.ndarray, w: np.ndarray, dt: float, u_max: float, tau_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """The world's command for a robot with no fresh one: drive v and w to zero, (u, tau) (B,).
+
+    u = -clip(v / dt, -u_max, u_max), tau = -clip(w / dt, -tau_max, tau_max). Why this law: under
+    zero-order hold v' = u is constant over the step and RK4 integrates it exactly, so
+    v_{k+1} = v_k + u dt lies between 0 and v_k: it never overshoots zero (no sign flip, no
+    oscillation), stops in one step when the actuator limits allow it (they are infinite by
+    default: the model's stop is then immediate) and otherwise decelerates at the limit, which
+    ``apply_limits`` leaves unclipped. Likewise w and tau. A real site sets ``[limits]``.
+    """
+    return -np.clip(v / dt, -u_max, u_max), -np.clip(w / dt, -tau_max, tau_max)

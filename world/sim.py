@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,6 +49,7 @@ class SimResult:
     wall_s: float  # wall time of the tick loop
     steps_per_s: float
     rebuilds: int  # Verlet list rebuilds
+    interrupted: bool = False  # stopped (``stop``) before the last tick: the goals are those of the ticks run
 
 
 class _Candidates:
@@ -138,7 +140,8 @@ class _Graphs:
 
     def step(self, state: State, prev: State | None) -> tuple[np.ndarray, np.ndarray, tuple, bool]:
         """Tick k's directed edges sorted by (src, dst): src, dst, their (dx, dy, r) offsets
-        q_src[k] - q_dst[k-1], and whether any edge of tick k-1 is gone."""
+        q_src[k] - q_dst[k-1] (at k = 0, ``prev`` None: q_src[0] - q_dst[0], the t = 0 states
+        exchanged before the first command), and whether any edge of tick k-1 is gone."""
         x, y = state.x, state.y
         xp, yp = (x, y) if prev is None else (prev.x, prev.y)
         c = self.cand
@@ -154,9 +157,6 @@ class _Graphs:
                 lost = int(old_key.size - np.count_nonzero(found))
             else:
                 lost = int(old_key.size)
-        if prev is None:  # tick 0: nobody has heard from anybody yet
-            z = np.zeros(0)
-            return np.zeros(0, np.int64), np.zeros(0, np.int64), (z, z, z), False
         # Brain's (and speed_law's) arithmetic is q_i - q_j componentwise, then np.hypot -- which
         # is slow (glibc's correctly rounded one), so it is taken only where the edge rule or the
         # laws can tell it from the plain square root (control.near_edge_thresholds, phi_support).
@@ -238,7 +238,7 @@ class _Flock:
         q = state.q
         sensed = self.obstacles.sense(state, applied.u, q)
         src, dst, offset, removed = self.graphs.step(state, prev)
-        nb = prev if prev is not None else state  # unused at k = 0 (no edges)
+        nb = prev if prev is not None else state  # k = 0: the neighbours' tick-0 states
         cmd = control.commands(
             theta=state.theta,
             v=state.v,
@@ -279,8 +279,13 @@ def simulate(
     run: str = "sim",
     progress: bool = False,
     keep_trajectory: bool = False,
+    stop: Callable[[], bool] | None = None,
 ) -> SimResult:
-    """Run ``scn`` for ``scn.ticks`` ticks; goals, precondition, final state, optional trajectory."""
+    """Run ``scn`` for ``scn.ticks`` ticks; goals, precondition, final state, optional trajectory.
+
+    ``stop`` is asked before each tick; once it says True the run ends there (``interrupted``), the
+    recording (if any) says "aborted", and the result holds the ticks simulated so far.
+    """
     n, ticks, dt = scn.robots, scn.ticks, scn.timing.dt
     state, pre = _start(scn, run)
     tracker = GoalTracker(scn, pre)
@@ -292,7 +297,10 @@ def simulate(
     if writer:
         writer.status("running", 0, 0)
     t0 = time.perf_counter()
+    done = 0
     for k in tqdm(range(ticks), disable=not progress, unit="tick", file=sys.stderr, dynamic_ncols=True):
+        if stop is not None and stop():
+            break
         t_ns = tick_time_ns(k, dt)
         sensed, cmd, src, dst, removed = flock.decide(state, prev, t_ns, applied)
         tracker.update(
@@ -309,15 +317,18 @@ def simulate(
             traj[k] = np.stack(state, axis=1)
         prev = state
         state, applied = tick.step(state, cmd.u, cmd.tau, scn.limits, dt)
+        done = k + 1
     wall = time.perf_counter() - t0
+    interrupted = done < ticks
     if writer:
-        writer.status("done", ticks, tick_time_ns(ticks, dt))
+        writer.status("aborted" if interrupted else "done", done, tick_time_ns(done, dt))
     return SimResult(
         goals=tracker.result(),
         precondition=pre,
         final=state,
-        trajectory=traj,
+        trajectory=traj if traj is None or not interrupted else traj[:done],
         wall_s=wall,
-        steps_per_s=ticks / wall if wall > 0 else math.inf,
+        steps_per_s=done / wall if wall > 0 else math.inf,
         rebuilds=flock.graphs.cand.rebuilds,
+        interrupted=interrupted,
     )

@@ -7,6 +7,8 @@ What the world does at tick k (ARCHITECTURE.md's information model) that both sh
   step, only those with ``distance < sensing_range``, sorted by (robot, obstacle);
 - ``robot_messages``: per robot its ``ProjectionAgents`` (sensing robots only) and ``Odometry``;
   ``command_messages`` and ``graph_message`` for what the sim records in the robots' stead;
+- ``world_commands``: the world's commands of tick k from the robots' latest, a braking command
+  (``physics.braking_commands``) for every robot without a fresh one;
 - ``step``: actuator limits and one RK4 step to X_{k+1};
 - ``initial_graph``: G(0) by rule 1, which the goals' precondition checks and the realtime
   warm-up waits for.
@@ -26,7 +28,7 @@ from zflock.agent import control
 from zflock.config import Limits, Scenario
 from zflock.layouts import State
 from zflock.world.neighbours import pairs_within
-from zflock.world.physics import Clipped, apply_limits, rk4_step
+from zflock.world.physics import Clipped, apply_limits, braking_commands, rk4_step
 
 
 def tick_time_ns(k: int, dt: float) -> int:
@@ -96,6 +98,47 @@ def nothing_applied(n: int) -> Clipped:
     return Clipped(np.zeros(n), np.zeros(n), no, no)
 
 
+class WorldCommands(NamedTuple):
+    """What the world applies at one tick, before the limits."""
+
+    u: np.ndarray  # (N,)
+    tau: np.ndarray  # (N,)
+    src: list[int]  # directed edges of the fresh commands, by (owner id, its neighbour list)
+    dst: list[int]
+    braked: list[int]  # ascending: robots without a fresh command, braked
+
+
+def world_commands(
+    state: State, cmds: dict[int, protocol.Command], oldest: int, limits: Limits, dt: float
+) -> WorldCommands:
+    """Tick k's commands: robot i's ``cmds[i]`` if its tick is >= ``oldest``, else (stale, or none:
+    dead, timed out, not yet commanding, two senders) the brake, which drives its v and w to zero
+    so that its body comes to rest instead of coasting on whatever it last did.
+
+    Lockstep passes ``oldest = k`` (every command of the barrier is tick k's), realtime
+    ``k - window`` (the ``CommandGate``'s window: stale exactly when no longer admissible).
+    A robot that commands on time gets its own u and tau unchanged (lockstep equals the sim).
+    """
+    n = state.x.size
+    u = np.zeros(n)
+    tau = np.zeros(n)
+    fresh = np.zeros(n, dtype=bool)
+    src: list[int] = []
+    dst: list[int] = []
+    for i in sorted(cmds):  # the loop the world always had; the brake itself is vectorised
+        c = cmds[i]
+        if c.tick < oldest:
+            continue
+        u[i], tau[i] = c.u, c.tau
+        fresh[i] = True
+        src.extend([i] * len(c.neighbours))
+        dst.extend(c.neighbours)
+    braked = np.flatnonzero(~fresh)
+    if braked.size:
+        u[braked], tau[braked] = braking_commands(state.v[braked], state.w[braked], dt, limits.u_max, limits.tau_max)
+    return WorldCommands(u, tau, src, dst, braked.tolist())
+
+
 def step(state: State, u: np.ndarray, tau: np.ndarray, limits: Limits, dt: float) -> tuple[State, Clipped]:
     """X_{k+1} from X_k under the computed commands (N,), and what was applied (after the limits)."""
     c = apply_limits(u, tau, limits.u_max, limits.tau_max)
@@ -144,18 +187,20 @@ def command_messages(
         out.append(
             protocol.Command(
                 run=run, tick=k, t_ns=t_ns, id=i, u=u[i], tau=tau[i], neighbours=nbs,
-                neighbour_ticks=[k - 1] * len(nbs), obstacles=obs_l[b_bounds[i] : b_bounds[i + 1]],
+                neighbour_ticks=[max(k - 1, 0)] * len(nbs), obstacles=obs_l[b_bounds[i] : b_bounds[i + 1]],
                 theta_ref=ref[i], seq=k,
             )
         )
     return out
 
 
-def graph_message(run: str, k: int, t_ns: int, src: np.ndarray | list[int], dst: np.ndarray | list[int]) -> protocol.Graph:
-    """Tick k's directed edges src -> dst (dst in N_src) of the commands applied."""
+def graph_message(
+    run: str, k: int, t_ns: int, src: np.ndarray | list[int], dst: np.ndarray | list[int], braked: list[int] | None = None
+) -> protocol.Graph:
+    """Tick k's directed edges src -> dst (dst in N_src) of the commands applied, and the robots braked."""
     if isinstance(src, np.ndarray):
         src, dst = src.tolist(), dst.tolist()
-    return protocol.Graph(run=run, tick=k, t_ns=t_ns, src=src, dst=dst)
+    return protocol.Graph(run=run, tick=k, t_ns=t_ns, src=src, dst=dst, braked=braked or [])
 
 
 class TickRecord(NamedTuple):

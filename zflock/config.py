@@ -17,6 +17,7 @@ import msgspec
 from msgspec import Meta, Struct
 
 from zflock.errors import ScenarioError
+from zflock.faults import Faults, with_faults  # noqa: F401 - with_faults re-exported: the [faults] table lives there
 
 # Finite values are bounded too: a scenario with x = 1e308 or R0 = 1e300 is refused with the
 # key named (msgspec's path), rather than overflowing the laws or the arena checks later.
@@ -130,9 +131,12 @@ class Runtime(_Conf):
     subscribe_margin: NonNegative = 2.0  # cells cover range + margin; re-subscribe after margin/2 [m]
     stale_after: Positive = 0.5  # realtime: a neighbour state older than this is ignored [s]
     # Lockstep: a robot whose command has not come within this many wall seconds is declared dead
-    # (its command held at zero) and the run goes on. Well above the robots' 1 s wait for a dead
+    # (braked to rest by the world, world.tick.world_commands) and the run goes on. Well above the robots' 1 s wait for a dead
     # neighbour, and above the stall of robots starved by a 10,000 msg/s flood on 2 cores (3 s seen).
     robot_timeout: Annotated[float, Meta(gt=0, le=3600)] = 10.0
+    # A lost world (or a link to it) is waited out this many wall seconds: robots brake and wait
+    # for a world of their run to return, the recorder keeps its file open; only then do they end.
+    run_timeout: Annotated[float, Meta(gt=0, le=86_400)] = 120.0
 
 
 class CirclesLayout(_Conf, tag="circles", tag_field="layout"):
@@ -199,6 +203,7 @@ class Scenario(_Conf):
     leader: Leader | None = None
     obstacles: list[Obstacle] = []
     init: Layout = CirclesLayout()
+    faults: Faults | None = None  # None: a perfect radio (the paper's scenarios)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -206,6 +211,8 @@ class Scenario(_Conf):
         if self.leader is not None and self.leader.id >= n:
             raise ValueError(f"leader.id {self.leader.id} is not a robot id (0..{n - 1})")
         _check_in_arena(self)
+        if self.faults is not None:
+            self.faults.check(self.runtime.mode, n)
 
     @property
     def ticks(self) -> int:

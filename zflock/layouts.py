@@ -95,3 +95,15 @@ def random_positions(n: int, spacing: float, link: float, rng: np.random.Generat
             grid.setdefault((cx, cy), []).append(placed)
             placed += 1
     return pts[:, 0].copy(), pts[:, 1].copy()
+
+
+def initial_neighbours_of(scn: Scenario, state0: State, i: int) -> set[int]:
+    """Robot ``i``'s neighbours in G(0) by the paper's rule 1 (eps1 < r < R - eps2), r = hypot(q_i - q_j).
+
+    Core, so that a robot knows whose tick-0 states its first command waits for; O(N) for one robot.
+    """
+    p = scn.params
+    r = np.hypot(state0.x[i] - state0.x, state0.y[i] - state0.y)
+    near = (r > p.eps1) & (r < p.R - p.eps2)
+    near[i] = False
+    return set(np.flatnonzero(near).tolist())

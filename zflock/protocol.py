@@ -125,10 +125,15 @@ class RxLog(Message, tag="rx"):
 
 
 class Graph(Message, tag="graph"):
-    """World: the directed edges (src -> dst: dst in N_src) of the commands applied at ``tick``."""
+    """World: the directed edges (src -> dst: dst in N_src) of the commands applied at ``tick``.
+
+    ``braked``: the robots (ascending) with no fresh command at ``tick``, to which the world
+    applied its braking command instead (``world.physics.braking_commands``).
+    """
 
     src: list[RobotId] = []
     dst: list[RobotId] = []
+    braked: list[RobotId] = []
 
 
 class WorldStatus(Message, tag="status"):
@@ -214,9 +219,12 @@ def decode(dec: msgspec.json.Decoder, payload: bytes | bytearray | memoryview, *
         raise ProtocolError(f"malformed: {exc}", "malformed") from None
     if msg.run != run:
         raise ProtocolError(f"wrong run {msg.run!r} (this run is {run!r})", "wrong_run")
-    for name in _FLOAT_FIELDS[type(msg)]:
-        if not math.isfinite(getattr(msg, name)):  # for decoders that carry inf and NaN (msgpack); JSON's 1e999 is caught above
-            raise ProtocolError(f"non-finite {type(msg).__name__}.{name}", "non_finite")
+    # JSON cannot carry inf or NaN (msgspec refuses the literals as malformed, 1e999 as out of
+    # range above), so only other decoders (msgpack) pay for the per-field check.
+    if not isinstance(dec, msgspec.json.Decoder):
+        for name in _FLOAT_FIELDS[type(msg)]:
+            if not math.isfinite(getattr(msg, name)):
+                raise ProtocolError(f"non-finite {type(msg).__name__}.{name}", "non_finite")
     if robots is not None:
         rid = getattr(msg, "id", None)
         if rid is not None and rid >= robots:
@@ -235,6 +243,8 @@ def _check_cmd(msg: Command) -> None:
 def _check_graph(msg: Graph) -> None:
     if len(msg.src) != len(msg.dst):
         raise ProtocolError("graph: src and dst differ in length", "inconsistent")
+    if len(msg.braked) > len(set(msg.braked)):
+        raise ProtocolError("graph: a robot braked twice", "inconsistent")
 
 
 def _check_rx(msg: RxLog) -> None:

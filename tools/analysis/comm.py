@@ -1,12 +1,26 @@
 """Communication of a distributed run from its recording: states sent, received and lost per robot
-pair, age at receive and staleness at use."""
+pair, age at receive and staleness at use; per link (sender -> receiver) what the radio did — loss
+and its bursts, delay, reordering, duplication — measured beside what the scenario's ``[faults]``
+injected.
+
+Measured from the rx logs alone (each robot lists the states it took in, in delivery order, with
+their age at delivery): a *reordered* delivery has a lower sender tick than an earlier delivery
+on its link (share of deliveries); a *duplicate* repeats an earlier delivery's (sender tick, age)
+(share of the distinct states delivered); a lockstep delivery
+is *late* by (receiver's tick - sender's tick - 1) ticks (0: in time for the next command); a
+*burst* is a run of consecutive lost states of a link.
+"""
 
 from __future__ import annotations
 
+import msgspec
 import numpy as np
 
+from zflock import faults, keys
 from zflock.tools.analysis.goals import tick_scenario
 from zflock.tools.analysis.replay import BLOCK_VALUES, Replay
+
+LINK_KEYS = ("burst_mean", "reorder_rate", "duplicate_rate")
 
 
 def _stats(values: np.ndarray, scale: float = 1.0) -> dict[str, float | int]:
@@ -52,8 +66,9 @@ def comm_stats(rp: Replay) -> dict | None:
         return np.bincount(codes % nn, minlength=int(nn)).reshape(n, n)  # [receiver, sender]
 
     exp_p, lost_p, recv_p = per_pair(expected), per_pair(lost), per_pair(received)
+    links = LinkStats(rp, expected, lost)
     pairs = [
-        {"receiver": int(i), "sender": int(j), "received": int(recv_p[i, j]), "expected": int(exp_p[i, j]), "lost": int(lost_p[i, j])}
+        {"receiver": int(i), "sender": int(j), "received": int(recv_p[i, j]), "expected": int(exp_p[i, j]), "lost": int(lost_p[i, j]), **links.pair(i, j)}
         for i, j in zip(*np.nonzero((exp_p > 0) | (recv_p > 0)), strict=True)
     ]
     per_robot = [
@@ -72,6 +87,9 @@ def comm_stats(rp: Replay) -> dict | None:
         "staleness_ms": _stats(rp.staleness, dt * 1e3),
         "per_robot": per_robot,
         "pairs": pairs,
+        **{k: v for k, v in links.summary(np.ones((n, n), dtype=bool)).items() if k in LINK_KEYS},
+        "late_ticks": _stats(links.late_all),
+        "faults": links.faults(),
     }
 
 
@@ -93,4 +111,144 @@ def comm_table(c: dict) -> str:
         s = c[key]
         if s["count"]:
             lines.append(f"  {label} ({unit}): p50 {s['p50']:.3g}  p95 {s['p95']:.3g}  p99 {s['p99']:.3g}  max {s['max']:.3g}  (n = {s['count']})")
-    return "\n".join(lines)
+    return "\n".join(lines + link_lines(c))
+
+
+def _num(v: float | None, fmt: str = ".3g") -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def link_lines(c: dict) -> list[str]:
+    """The radio per link: reordering, duplication, bursts, lateness; injected beside measured."""
+    late = c.get("late_ticks", {"count": 0})
+    out = [
+        f"  links: reordered {100 * c['reorder_rate']:.2f} %, duplicated {100 * c['duplicate_rate']:.2f} % of deliveries; "
+        f"mean loss burst {_num(c['burst_mean'])} states" + (f"; late (ticks) mean {late['mean']:.3g} max {late['max']:.3g}" if late["count"] else "")
+    ]
+    f = c.get("faults")
+    if f is None:
+        return out
+    inj, got = f["injected"], f["faulted"]
+    unit = inj["delay_unit"]
+    where = "every link" if not (inj["receivers"] or inj["senders"]) else f"receivers {inj['receivers'] or 'all'} <- senders {inj['senders'] or 'all'}"
+    out.append(f"  faults injected -> measured on {got['links']} links ({where}):")
+    rows = [
+        ("loss", inj["loss"], got["loss_rate"], ""), ("mean loss burst", inj["burst_mean"], got["burst_mean"], " states"),
+        ("delay", inj["delay_mean"], f["delay_measured"], f" {unit}" + (" (age at delivery)" if unit == "ms" else " (late)")),
+        ("reordered", inj["reorder"], got["reorder_rate"], ""), ("duplicated", inj["duplicate"], got["duplicate_rate"], ""),
+    ]
+    out += [f"    {name:<16} {_num(a, '.4g'):>9} -> {_num(b, '.4g'):<9}{u}" for name, a, b, u in rows]
+    return out
+
+
+def rx_entry_ticks(rp: Replay) -> np.ndarray | None:
+    """Per rx log entry the tick its receiver logged it at, aligned with ``rp.rx_sender``; None if unknown.
+
+    Taken from the replay when it has it, else read back from the rx channel (the same messages
+    the replay kept: ids and parallel lists valid), checked against the replay's entries.
+    """
+    have = getattr(rp, "rx_recv_tick", None)
+    if have is not None:
+        return have
+    view = msgspec.defstruct("RxTicks", [("tick", int), ("id", int), ("senders", list[int]), ("sender_ticks", list[int]), ("age_ns", list[int])])
+    dec = msgspec.json.Decoder(view)
+    topic = keys.channel(keys.rx(rp.rec.info.run, 0))
+    ticks, recv = [], []
+    for batch in rp.rec.iter_chunks({topic}):
+        for payload in batch.payloads.get(topic, []):
+            try:
+                m = dec.decode(payload)
+            except (msgspec.ValidationError, msgspec.DecodeError):
+                continue
+            ok = m.id < rp.n and len(m.senders) == len(m.sender_ticks) == len(m.age_ns) and all(0 <= s < rp.n for s in m.senders)
+            if ok:
+                ticks += [m.tick] * len(m.senders)
+                recv += [m.id] * len(m.senders)
+    out = np.asarray(ticks, dtype=np.int64)
+    return out if np.array_equal(np.asarray(recv, dtype=np.int64), rp.rx_recv) else None
+
+
+class LinkStats:
+    """What each link (receiver i <- sender j, arrays [i, j]) delivered, lost and when."""
+
+    def __init__(self, rp: Replay, expected: np.ndarray, lost: np.ndarray) -> None:
+        n = self.n = rp.n
+        nn = n * n
+        self.scn, self.mode = rp.scn, rp.rec.info.mode
+        self.exp = np.bincount(expected % nn, minlength=nn).reshape(n, n)
+        self.lost = np.bincount(lost % nn, minlength=nn).reshape(n, n)
+        link_e, t_e = expected % nn, expected // nn
+        order = np.lexsort((t_e, link_e))
+        flag, le = np.isin(expected, lost, assume_unique=True)[order], link_e[order]
+        start = flag & ~np.concatenate([[False], flag[:-1] & (le[1:] == le[:-1])])
+        self.runs = np.bincount(le[start], minlength=nn).reshape(n, n)
+
+        link = rp.rx_recv * n + rp.rx_sender
+        st, age = rp.rx_sender_tick, rp.rx_age_ns
+        self.deliveries = np.bincount(link, minlength=nn).reshape(n, n)
+        by = np.argsort(link, kind="stable")  # per link, in delivery order
+        v = link[by] * (int(st.max(initial=0)) + 2) + st[by]
+        before = np.maximum.accumulate(np.concatenate([[-1], v[:-1]]))
+        self.reordered = np.bincount(link[by][v < before], minlength=nn).reshape(n, n)
+        o = np.lexsort((age, st, link))
+        same = (link[o][1:] == link[o][:-1]) & (st[o][1:] == st[o][:-1]) & (age[o][1:] == age[o][:-1])
+        self.duplicated = np.bincount(link[o][1:][same], minlength=nn).reshape(n, n)
+        ms = age * 1e-6
+        self.age_sum = np.bincount(link, weights=ms, minlength=nn).reshape(n, n)
+        self.age_sq = np.bincount(link, weights=ms * ms, minlength=nn).reshape(n, n)
+        self.late_all = np.zeros(0, np.int64)
+        self.late_sum = None
+        ticks = rx_entry_ticks(rp) if self.mode == "lockstep" and link.size else None
+        if ticks is not None:
+            self.late_all = np.maximum(ticks - st - 1, 0)
+            self.late_sum = np.bincount(link, weights=self.late_all, minlength=nn).reshape(n, n)
+
+    def pair(self, i: int, j: int) -> dict:
+        d = int(self.deliveries[i, j])
+        out = {"deliveries": d, "reordered": int(self.reordered[i, j]), "duplicated": int(self.duplicated[i, j]), "loss_runs": int(self.runs[i, j])}
+        if d:
+            mean = self.age_sum[i, j] / d
+            out["age_ms_mean"] = float(mean)
+            out["age_ms_sd"] = float(np.sqrt(max(self.age_sq[i, j] / d - mean * mean, 0.0)))
+            if self.late_sum is not None:
+                out["late_ticks_mean"] = float(self.late_sum[i, j] / d)
+        return out
+
+    def summary(self, mask: np.ndarray) -> dict:
+        """Totals and rates over the links in ``mask`` (n, n)."""
+
+        def total(a: np.ndarray) -> float:
+            return float(a[mask].sum())
+
+        d, e, lost, runs = total(self.deliveries), total(self.exp), total(self.lost), total(self.runs)
+        out = {
+            "links": int((mask & ((self.exp > 0) | (self.deliveries > 0))).sum()),
+            "expected": int(e), "lost": int(lost), "loss_rate": lost / e if e else 0.0,
+            "burst_mean": lost / runs if runs else None,
+            "deliveries": int(d),
+            "reorder_rate": total(self.reordered) / d if d else 0.0,
+            # of the distinct states delivered, the share delivered twice (the injected probability)
+            "duplicate_rate": total(self.duplicated) / (d - total(self.duplicated)) if d else 0.0,
+            "age_ms_mean": total(self.age_sum) / d if d else None,
+            "late_ticks_mean": total(self.late_sum) / d if d and self.late_sum is not None else None,
+        }
+        return out
+
+    def faults(self) -> dict | None:
+        """Injected (the recording's scenario) beside measured, on the faulted links and on the others."""
+        f = self.scn.faults
+        if f is None:
+            return None
+        lv = faults.levels(f, self.mode)
+        n = self.n
+        on = np.array([[i != j and faults.applies(f, i, j) for j in range(n)] for i in range(n)], dtype=bool)
+        lock = self.mode == "lockstep"
+        injected = {
+            "loss": faults.stationary_loss(lv), "burst_mean": faults.mean_burst(lv),
+            "delay_mean": faults.mean_delay(lv) if lock else f.delay_ms + f.jitter_ms / 2, "delay_unit": "ticks" if lock else "ms",
+            "reorder": f.reorder, "duplicate": f.duplicate, "receivers": list(f.receivers), "senders": list(f.senders),
+        }
+        faulted = self.summary(on)
+        clean = self.summary(~on & ~np.eye(n, dtype=bool))
+        delay = faulted["late_ticks_mean"] if lock else faulted["age_ms_mean"]  # realtime: the delay counts from the sending
+        return {"injected": injected, "faulted": faulted, "clean": clean if clean["links"] else None, "delay_measured": delay}

@@ -3,177 +3,32 @@
 Speed: payloads come per chunk from ``Recording.iter_chunks``; each channel is decoded by a
 msgspec decoder of a *view* of its message type (the fields analysis needs, with their protocol
 types, built from ``zflock.protocol``'s Structs) and turned into per-tick numpy arrays.
+
+Validation on read (the recorder stores what it receives undecoded): a message is refused, counted
+in ``bad`` by kind and reason, if it does not decode, names a robot outside the run, has non-finite
+numbers or unequal lists, or (distributed runs) fails ``nodes.plausibility``'s stateless checks.
+A run in several parts (``recording.parts``) is read as one: what an earlier part holds is taken
+once (``duplicates``); the odometry ticks no part holds are the ``gaps``.
 """
 
 from __future__ import annotations
 
-import itertools
 import math
 import sys
 from collections import Counter
 from dataclasses import dataclass
-from operator import attrgetter
-from typing import Literal
 
-import msgspec
 import numpy as np
 from tqdm import tqdm
 
-from zflock import keys, protocol
 from zflock.config import Scenario
 from zflock.errors import RecordingError
 from zflock.layouts import State
 from zflock.recording import Recording
+from zflock.recording.parts import recording_gaps
+from zflock.tools.analysis.decode import Decoded, Topics
 
 BLOCK_VALUES = 4_000_000  # array elements per block of vectorised work (bounds memory)
-
-# --------------------------------------------------------------------------- decoding
-
-
-def _view(t: type[protocol.Message], names: tuple[str, ...], run: str, **types: object) -> type[msgspec.Struct]:
-    """A Struct that decodes only ``names`` of ``t`` (protocol types and defaults; ``types`` overrides), checking tag and run."""
-    fields = {f.name: f for f in msgspec.structs.fields(t)}
-    spec: list[tuple] = []
-    for name in names:
-        f = fields[name]
-        typ = types.get(name, f.type)
-        if f.required:
-            spec.append((name, typ))
-        elif f.default_factory is not msgspec.NODEFAULT:
-            spec.append((name, typ, msgspec.field(default_factory=f.default_factory)))
-        else:
-            spec.append((name, typ, f.default))
-    spec.append(("run", Literal[run]))
-    return msgspec.defstruct(f"{t.__name__}View", spec, kw_only=True, tag_field="type", tag=t.__struct_config__.tag)
-
-
-_BetaAgent = msgspec.defstruct("ProjectionAgentView", [("theta_ddot", float)])
-
-
-class _Topics:
-    def __init__(self, run: str) -> None:
-        self.odom = keys.channel(keys.odom(run, 0))
-        self.cmd = keys.channel(keys.cmd(run, 0))
-        self.beta = keys.channel(keys.beta(run, 0))
-        self.rx = keys.channel(keys.rx(run, 0))
-        self.state = keys.channel(keys.state(run, (0, 0), 0))
-        self.graph = keys.graph(run)
-        self.status = keys.status(run)
-        self.health = keys.channel(keys.health(run, "node"))
-
-
-def _max_abs_theta_ddot(ms: list) -> np.ndarray:
-    return np.fromiter((max((abs(a.theta_ddot) for a in m.agents), default=-math.inf) for m in ms), float, len(ms))
-
-
-class _Columns:
-    """One channel's messages as numpy columns, appended chunk by chunk; list fields flattened with lengths."""
-
-    def __init__(self, scalars: dict[str, type], lists: tuple[str, ...] = (), derived: dict | None = None) -> None:
-        self.scalars = scalars
-        self.lists = lists
-        self.derived = derived or {}
-        self.parts: dict[str, list[np.ndarray]] = {k: [] for k in (*scalars, *lists, *self.derived)}
-        self.len_parts: dict[str, list[np.ndarray]] = {k: [] for k in lists}
-
-    def add(self, ms: list) -> None:
-        m = len(ms)
-        for name, dtype in self.scalars.items():
-            self.parts[name].append(np.fromiter(map(attrgetter(name), ms), dtype, m))
-        for name in self.lists:
-            values = list(map(attrgetter(name), ms))
-            self.len_parts[name].append(np.fromiter(map(len, values), np.int64, m))
-            self.parts[name].append(np.fromiter(itertools.chain.from_iterable(values), np.int64))
-        for name, fn in self.derived.items():
-            self.parts[name].append(fn(ms))
-
-    def finish(self, kind: str, n: int, bad: Counter) -> dict[str, np.ndarray]:
-        """Columns without the messages naming a robot >= n, with non-finite numbers, or with unequal parallel lists (counted)."""
-        cols = {k: np.concatenate(v) if v else np.zeros(0, self.scalars.get(k, np.int64)) for k, v in self.parts.items()}
-        lens = {k: np.concatenate(v) if v else np.zeros(0, np.int64) for k, v in self.len_parts.items()}
-        size = next(iter(cols.values())).size if self.scalars else 0
-        keep = np.ones(size, dtype=bool)
-
-        def drop(mask: np.ndarray, reason: str) -> None:
-            new = mask & keep
-            if new.any():
-                bad[f"{kind}: {reason}"] += int(new.sum())
-                keep[new] = False
-
-        for name, dtype in self.scalars.items():
-            if dtype is float:
-                drop(~np.isfinite(cols[name]), "non-finite")
-        for name in self.derived:  # a maximum: -inf (nothing to take it over) is fine, NaN and +inf are not
-            drop(np.isnan(cols[name]) | (cols[name] == math.inf), "non-finite")
-        if "id" in cols:
-            drop(cols["id"] >= n, f"robot id outside 0..{n - 1}")
-        if self.lists:
-            first = lens[self.lists[0]]
-            for name in self.lists[1:]:
-                drop(lens[name] != first, "list lengths differ")
-            for name in ("src", "dst", "senders"):
-                if name in cols and cols[name].size:
-                    owner = np.repeat(np.arange(size), lens[name])
-                    drop(np.bincount(owner[cols[name] >= n], minlength=size) > 0, f"robot id outside 0..{n - 1}")
-        out = {k: v[keep] for k, v in cols.items() if k not in self.lists}
-        for name in self.lists:
-            out[name] = cols[name][np.repeat(keep, lens[name])]
-            out[f"{name}_len"] = lens[name][keep]
-        return out
-
-
-class _Decoded:
-    """Every channel analysis uses, decoded by per-type view decoders into columns; bad messages counted by reason."""
-
-    def __init__(self, run: str, robots: int, comm: bool) -> None:
-        self.n = robots
-        self.bad: Counter[str] = Counter()
-        self.first_error: dict[str, str] = {}
-        m = protocol
-        i, f, b = np.int64, float, bool
-        nb = ("neighbour_ticks",) if comm else ()
-        spec = {
-            "odom": (m.Odometry, _Columns({"tick": i, "t_ns": i, "id": i, "x": f, "y": f, "theta": f, "v": f, "w": f, "u_clipped": b, "tau_clipped": b})),
-            "cmd": (m.Command, _Columns({"tick": i, "id": i, "u": f, "tau": f, "seq": i}, nb)),
-            "beta": (m.ProjectionAgents, _Columns({"tick": i, "id": i}, derived={"theta_ddot": _max_abs_theta_ddot})),
-            "graph": (m.Graph, _Columns({"tick": i}, ("src", "dst"))),
-            "state": (m.RobotState, _Columns({"tick": i, "id": i})),
-            "rx": (m.RxLog, _Columns({"tick": i, "id": i}, ("senders", "sender_ticks", "age_ns"))),
-        }
-        self.columns = {kind: cols for kind, (_t, cols) in spec.items()}
-        self.dec = {
-            kind: msgspec.json.Decoder(_view(t, (*c.scalars, *c.lists, *(("agents",) if kind == "beta" else ())), run, agents=list[_BetaAgent]))
-            for kind, (t, c) in spec.items()
-        }
-        self.dec["status"] = msgspec.json.Decoder(_view(m.WorldStatus, ("tick", "state", "ticks", "alive", "reason"), run))
-        self.dec["health"] = msgspec.json.Decoder(_view(m.Health, ("node", "counters"), run))
-        self.status: list = []
-        self.health: dict[str, dict[str, int]] = {}
-
-    def take(self, kind: str, payloads: list[bytes]) -> None:
-        decode = self.dec[kind].decode
-        ms = []
-        append = ms.append
-        for p in payloads:
-            try:
-                append(decode(p))
-            except (msgspec.ValidationError, msgspec.DecodeError) as exc:
-                reason = f"{kind}: {'invalid' if isinstance(exc, msgspec.ValidationError) else 'malformed'}"
-                self.bad[reason] += 1
-                self.first_error.setdefault(reason, str(exc))
-        if kind == "status":
-            self.status += ms
-        elif kind == "health":
-            for h in ms:
-                self.health[h.node] = dict(h.counters)
-        elif ms:
-            self.columns[kind].add(ms)
-
-    def finish(self, kind: str) -> dict[str, np.ndarray]:
-        return self.columns[kind].finish(kind, self.n, self.bad)
-
-
-# --------------------------------------------------------------------------- the replay
 
 
 @dataclass
@@ -212,10 +67,17 @@ class Replay:
     rx_id: np.ndarray
     rx_recv: np.ndarray  # (F,) per RxLog entry: receiver, sender, the state's tick, age at receive
     rx_sender: np.ndarray
+    rx_recv_tick: np.ndarray  # (F,) per RxLog entry: the tick of the command it was taken in for
     rx_sender_tick: np.ndarray
     rx_age_ns: np.ndarray
     staleness: np.ndarray  # (U,) cmd tick - neighbour tick, per neighbour state used
     commands_missing: int  # gaps in each robot's command seq (see seq_gaps)
+    parts: int = 1  # files the run was recorded in (a restarted recorder: recording.parts)
+    gaps: list[tuple[int, int]] | None = None  # (first, last) odometry ticks no part holds (recording gaps)
+    duplicates: dict[str, int] | None = None  # per kind: messages of a later part that an earlier part held (taken once)
+    graph_tick: np.ndarray | None = None  # (G,) each graph message's tick
+    braked_tick: np.ndarray | None = None  # (B,) per robot braked at a graph tick (Graph.braked): the tick, the robot
+    braked_id: np.ndarray | None = None
 
     def edges(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Directed edges (robot ids) in force at tick index k."""
@@ -242,23 +104,24 @@ def _latest_at(ticks: np.ndarray, item_tick: np.ndarray, item_key: np.ndarray, k
     return out
 
 
-def _read(rec: Recording, topics: _Topics, *, progress: bool) -> tuple[_Decoded, Counter[str]]:
+def _read(rec: Recording, topics: Topics, *, progress: bool) -> tuple[Decoded, Counter[str]]:
     """Every chunk of ``rec`` through the decoders of the channels analysis uses; messages counted per topic."""
     info = rec.info
     kind_of = {
         topics.odom: "odom", topics.cmd: "cmd", topics.beta: "beta", topics.graph: "graph", topics.state: "state",
         topics.rx: "rx", topics.status: "status", topics.health: "health",
     }
-    dec = _Decoded(info.run, info.robots, comm=info.mode != "sim")
+    # Stateless plausibility only for what came over the network (a sim's own file is its truth).
+    dec = Decoded(info.run, info.robots, comm=info.mode != "sim", scn=None if info.mode == "sim" else info.scenario())
     counts: Counter[str] = Counter()
     done = 0
-    with tqdm(total=rec.path.stat().st_size, unit="B", unit_scale=True, disable=not progress, file=sys.stderr, desc="reading", dynamic_ncols=True) as bar:
+    with tqdm(total=rec.size, unit="B", unit_scale=True, disable=not progress, file=sys.stderr, desc="reading", dynamic_ncols=True) as bar:
         for batch in rec.iter_chunks():
             for topic, payloads in batch.payloads.items():
                 counts[topic] += len(payloads)
                 kind = kind_of.get(topic)
                 if kind is not None:
-                    dec.take(kind, payloads)
+                    dec.take(kind, payloads, batch.part)
             bar.update(batch.end_offset - done)
             done = batch.end_offset
         bar.update(bar.total - done)  # the summary section after the last chunk
@@ -270,7 +133,7 @@ def load(rec: Recording, *, progress: bool = False) -> Replay:
     info = rec.info
     scn = info.scenario()
     n = info.robots
-    topics = _Topics(info.run)
+    topics = Topics(info.run)
     dec, counts = _read(rec, topics, progress=progress)
     od = dec.finish("odom")
     if od["tick"].size == 0:
@@ -298,6 +161,7 @@ def load(rec: Recording, *, progress: bool = False) -> Replay:
     tau[has] = cm["tau"][at[has]]
 
     gr = dec.finish("graph")
+    braked = np.array(dec.braked, dtype=np.int64).reshape(-1, 2)
     g_ptr = np.concatenate([[0], np.cumsum(gr["src_len"])]).astype(np.int64)
     graph_of_tick = _latest_at(ticks, gr["tick"], np.zeros(gr["tick"].size, np.int64), 1)[:, 0]
 
@@ -316,21 +180,28 @@ def load(rec: Recording, *, progress: bool = False) -> Replay:
         g_src=gr["src"], g_dst=gr["dst"], beta_max=beta_max,
         counts=dict(counts), bad=dict(dec.bad), first_error=dec.first_error, statuses=dec.status, health=dec.health,
         state_tick=st["tick"], state_id=st["id"], rx_tick=rx["tick"], rx_id=rx["id"],
-        rx_recv=np.repeat(rx["id"], rx["senders_len"]), rx_sender=rx["senders"], rx_sender_tick=rx["sender_ticks"],
-        rx_age_ns=rx["age_ns"], staleness=staleness, commands_missing=seq_gaps(cm["id"], cm["seq"]),
+        rx_recv=np.repeat(rx["id"], rx["senders_len"]),
+        rx_recv_tick=np.repeat(rx["tick"], rx["senders_len"]), rx_sender=rx["senders"], rx_sender_tick=rx["sender_ticks"],
+        rx_age_ns=rx["age_ns"], staleness=staleness, commands_missing=seq_gaps(cm["id"], cm["seq"], cm["part"]),
+        parts=len(getattr(rec, "parts", ())) or 1, gaps=recording_gaps(ticks), duplicates=dict(dec.dups),
+        graph_tick=gr["tick"], braked_tick=braked[:, 0], braked_id=braked[:, 1],
     )
 
 
-def seq_gaps(ids: np.ndarray, seqs: np.ndarray) -> int:
+def seq_gaps(ids: np.ndarray, seqs: np.ndarray, parts: np.ndarray | None = None) -> int:
     """Commands a robot sent that the recording lacks: the seq numbers skipped between consecutive
     commands of one robot, in file order. ids, seqs: (M,) -> int.
 
     Realtime traffic DROPs under congestion (the recorder's link included), so this is how a loss
     shows; in lockstep (seq = tick) it counts the ticks a robot was dead. A restarted robot's
-    seq starting again lower is not a gap.
+    seq starting again lower is not a gap. With ``parts`` (M,) (the file of each command), a
+    step from one part to the next is the recorder's gap, not the robot's: not counted.
     """
     order = np.argsort(ids, kind="stable")
     s, same = seqs[order], ids[order][1:] == ids[order][:-1]
+    if parts is not None:
+        p = parts[order]
+        same &= p[1:] == p[:-1]
     step = np.diff(s)
     return int(np.sum((step - 1)[same & (step > 1)]))
 

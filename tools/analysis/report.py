@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgspec
@@ -10,7 +10,7 @@ import numpy as np
 
 from zflock.recording import invalid_topic, open_recording
 from zflock.tools.analysis.comm import comm_stats, comm_table
-from zflock.tools.analysis.goals import goals, min_distances
+from zflock.tools.analysis.goals import braked_entries, braking, goals, min_distances
 from zflock.tools.analysis.replay import Replay, load
 from zflock.world.goals import Goals, Precondition, goals_table
 
@@ -22,6 +22,7 @@ class Analysis:
     precondition: Precondition
     comm: dict | None
     d_min: np.ndarray | None  # (T,) per tick, if computed vectorised
+    braking: dict = field(default_factory=lambda: {"robots": {}, "total_ticks": 0, "total_s": 0.0})  # goals.braking
 
     def recording_info(self) -> dict:
         rec, rp = self.replay.rec, self.replay
@@ -44,6 +45,7 @@ class Analysis:
             "first_tick": int(rp.ticks[0]),
             "commands_missing": rp.commands_missing,
             "status": None if last is None else {"state": last.state, "tick": last.tick, "reason": last.reason},
+            **parts_info(rp),
         }
 
     def as_json(self) -> dict:
@@ -54,6 +56,7 @@ class Analysis:
         out["recording"] = self.recording_info()
         out["comm"] = self.comm
         out["health"] = self.replay.health
+        out["braking"] = self.braking
         return out
 
 
@@ -62,8 +65,9 @@ def analyze(path: str | Path, *, progress: bool = False) -> Analysis:
     rec = open_recording(path)
     rp = load(rec, progress=progress)
     d_min = min_distances(rp)
-    g, pre = goals(rp, d_min)
-    return Analysis(rp, g, pre, comm_stats(rp), d_min)
+    entries = braked_entries(rp)
+    g, pre = goals(rp, d_min, entries)
+    return Analysis(rp, g, pre, comm_stats(rp), d_min, braking(rp, entries))
 
 
 def report(a: Analysis, verbose: bool = False) -> str:
@@ -86,6 +90,8 @@ def report(a: Analysis, verbose: bool = False) -> str:
     if info["commands_missing"]:
         what = "dropped in transit or robots dead" if info["mode"] == "realtime" else "ticks at which robots were dead"
         lines.append(f"note: {info['commands_missing']} commands missing from the recording (gaps in command seq: {what})")
+    lines += parts_lines(info)
+    lines += braking_lines(a.braking)
     if info["status"] and info["status"]["state"] != "done":
         lines.append(f"note: last world status {info['status']['state']} {info['status']['reason']}".rstrip())
     for w in a.precondition.warnings:
@@ -95,6 +101,17 @@ def report(a: Analysis, verbose: bool = False) -> str:
         lines.append(comm_table(a.comm))
     lines += health_lines(a.replay.health, verbose)
     return "\n".join(lines)
+
+
+def braking_lines(b: dict) -> list[str]:
+    """Robots the world braked (no fresh command): one line, robots by id, and the total."""
+    if not b["robots"]:
+        return []
+    per = ", ".join(f"robot {r} {v['ticks']} ticks (longest {v['longest_s']:.2f} s)" for r, v in sorted(b["robots"].items(), key=lambda rv: int(rv[0])))
+    return [
+        f"note: braked by the world (no fresh command): {per}; total {b['total_ticks']} robot-ticks ({b['total_s']:.2f} s);"
+        " the goals leave a robot out while braked (its body still counts in the min distance)"
+    ]
 
 
 def _robot_id(node: str) -> int | None:
@@ -163,3 +180,21 @@ def compare_table(a: Analysis, b: Analysis) -> str:
     if a.comm is not None and b.comm is not None:
         lines.append(f"  {'loss rate':<{width}} {a.comm['loss_rate']:>12.4g} {b.comm['loss_rate']:>12.4g} {b.comm['loss_rate'] - a.comm['loss_rate']:>12.4g}")
     return "\n".join(lines)
+
+
+def parts_info(rp: Replay) -> dict:
+    """How the run was recorded: files, recording gaps (odometry ticks no file holds), messages taken once."""
+    files = [str(p.path) for p in getattr(rp.rec, "parts", ())] or [str(rp.rec.path)]
+    return {"parts": files, "gaps": [list(g) for g in rp.gaps or []], "duplicates": rp.duplicates or {}}
+
+
+def parts_lines(info: dict) -> list[str]:
+    lines = []
+    if len(info["parts"]) > 1:
+        taken = sum(info["duplicates"].values())
+        lines.append(f"note: one run in {len(info['parts'])} files ({', '.join(Path(p).name for p in info['parts'])})"
+                     + (f"; {taken} messages held by two files taken once" if taken else ""))
+    if info["gaps"]:
+        shown = ", ".join(f"{g[0]}..{g[1]}" for g in info["gaps"][:10])
+        lines.append(f"note: recording gaps (ticks no file holds): {shown}" + (" ..." if len(info["gaps"]) > 10 else ""))
+    return lines

@@ -12,9 +12,10 @@
   truncated file is read as far as it goes.
 
 Modules: ``runinfo`` (names, metadata), ``scene`` (Foxglove scene), ``writer`` (``Recorder``),
-``reader`` (``open_recording``).
+``reader`` (``open_recording``), ``parts`` (a run recorded in several files: a restarted recorder).
 """
 
+from zflock.recording.parts import PART_RECORD, RunRecording, next_part, open_run, part_file
 from zflock.recording.reader import MCAP_MAGIC, ChunkBatch, Recording, open_recording
 from zflock.recording.runinfo import (
     INVALID_TOPIC_LEAF,
@@ -35,6 +36,7 @@ __all__ = [
     "FRAME_ID",
     "INVALID_TOPIC_LEAF",
     "MCAP_MAGIC",
+    "PART_RECORD",
     "METADATA_NAME",
     "SCENE_HZ",
     "SCENE_SCHEMA_NAME",
@@ -46,8 +48,12 @@ __all__ = [
     "Recorder",
     "Recording",
     "RunInfo",
+    "RunRecording",
     "invalid_topic",
+    "next_part",
     "open_recording",
+    "open_run",
+    "part_file",
     "scene_topic",
     "scene_update_schema",
     "schema_for",

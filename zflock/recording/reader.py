@@ -12,7 +12,7 @@ import io
 import os
 import struct
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,6 +46,7 @@ class ChunkBatch:
 
     end_offset: int
     payloads: dict[str, list[bytes]]
+    part: int = 0  # index of the file in a run recorded in several parts (``parts.RunRecording``)
 
 
 @dataclass
@@ -75,6 +76,11 @@ class Recording:
     end_offset: int | None = None  # truncated: the file position after the last complete record
     corrupt_chunks: int = 0
     undecodable: int = 0
+
+    @property
+    def size(self) -> int:
+        """Bytes to read (the file's size)."""
+        return self.path.stat().st_size
 
     @property
     def summary(self) -> dict | None:
@@ -218,8 +224,16 @@ def _opname(opcode: int) -> str:
         return f"unknown (opcode {opcode})"
 
 
-def open_recording(path: str | Path) -> Recording:
-    """Open a zflock recording; RecordingError if it is missing, not MCAP, or not zflock's."""
+def open_recording(path: str | Path | Sequence[str | Path]) -> Recording:
+    """Open a zflock recording; RecordingError if it is missing, not MCAP, or not zflock's.
+
+    A run folder or several files of one run (a restarted recorder's parts) are opened as one
+    ``parts.RunRecording``.
+    """
+    if not isinstance(path, (str, Path)) or Path(path).is_dir():
+        from zflock.recording.parts import open_run  # parts builds on this module
+
+        return open_run(path)
     path = Path(path)
     if not path.is_file():
         raise RecordingError(f"no recording at {path}")

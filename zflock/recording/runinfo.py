@@ -39,6 +39,7 @@ class RunInfo:
     version: str = zflock.__version__
     host: str = field(default_factory=socket.gethostname)
     started_ns: int = field(default_factory=time.time_ns)
+    part: int = 1  # which file of the run this is: a restarted recorder writes part 2, 3, ... (recording.parts)
 
     def as_metadata(self) -> dict[str, str]:
         return {
@@ -51,6 +52,7 @@ class RunInfo:
             "zflock_version": self.version,
             "host": self.host,
             "started_ns": str(self.started_ns),
+            "part": str(self.part),
         }
 
     @classmethod
@@ -66,6 +68,7 @@ class RunInfo:
                 version=md.get("zflock_version", "?"),
                 host=md.get("host", "?"),
                 started_ns=int(md.get("started_ns", "0")),
+                part=int(md.get("part", "1")),
             )
         except (KeyError, ValueError) as exc:
             raise RecordingError(f"zflock metadata record is incomplete: {exc}") from exc

@@ -147,6 +147,8 @@ _LEADER_COLOR = FxColor(0.84, 0.15, 0.16, 1.0)
 _EDGE_COLOR = FxColor(0.5, 0.5, 0.5, 0.8)
 _OBSTACLE_COLOR = FxColor(0.55, 0.34, 0.29, 0.7)
 _LABEL_COLOR = FxColor(0.1, 0.1, 0.1, 1.0)
+_odom_decoder = msgspec.json.Decoder(protocol.Odometry)
+_graph_decoder = msgspec.json.Decoder(protocol.Graph)
 _IDENTITY = FxQuaternion(0.0, 0.0, 0.0, 1.0)
 _ORIGIN = FxPose(FxVector3(0.0, 0.0, 0.0), _IDENTITY)
 _FOREVER = FxTime(0, 0)
@@ -159,6 +161,7 @@ class SceneBuilder:
         self.period_ns = period_ns
         self.leader = scn.leader.id if scn.leader is not None else -1
         self.latest: dict[int, protocol.Odometry] = {}
+        self.raw: dict[int, bytes] = {}  # odometry bytes not decoded yet, per robot (odom_raw)
         self.bucket: int | None = None
         self.obstacles = [
             FxCylinder(FxPose(FxVector3(o.x, o.y, 0.5), _IDENTITY), FxVector3(2 * o.radius, 2 * o.radius, 1.0), 1.0, 1.0, _OBSTACLE_COLOR)
@@ -167,6 +170,29 @@ class SceneBuilder:
 
     def odom(self, msg: protocol.Odometry) -> None:
         self.latest[msg.id] = msg
+
+    def odom_raw(self, robot: int | None, payload: bytes) -> None:
+        """An odometry's wire bytes (the recorder does not decode them); decoded only when a scene is drawn."""
+        if robot is not None:
+            self.raw[robot] = payload
+
+    def graph_raw(self, t_ns: int, payload: bytes, log_time_ns: int) -> FxSceneUpdate | None:
+        """``graph`` of a Graph's wire bytes: decoded (with the odometry since the last scene) only when a scene is due."""
+        if t_ns // self.period_ns == self.bucket:
+            return None
+        try:
+            g = _graph_decoder.decode(payload)
+        except (msgspec.ValidationError, msgspec.DecodeError):
+            return None  # the analysis counts it; the scene waits for the next graph
+        for rid, p in self.raw.items():
+            try:
+                m = _odom_decoder.decode(p)
+            except (msgspec.ValidationError, msgspec.DecodeError):
+                continue
+            if m.id == rid and all(math.isfinite(v) for v in (m.x, m.y, m.theta)):
+                self.latest[rid] = m
+        self.raw.clear()
+        return self.graph(g, log_time_ns)
 
     def graph(self, g: protocol.Graph, log_time_ns: int) -> FxSceneUpdate | None:
         bucket = g.t_ns // self.period_ns

@@ -19,12 +19,14 @@ Foxglove plays it without jumps back.
 from __future__ import annotations
 
 import os
+import struct
 import threading
 import time
 from pathlib import Path
 from typing import Self
 
 import msgspec
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 import zflock
@@ -108,6 +110,59 @@ class _OsFile:
         os.close(self._fd)
 
 
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # MCAP message record: opcode (0x05), length, channel, sequence, log time, publish time
+
+
+class _FastMessages:
+    """``mcap.Writer.add_message`` without its per-message objects and calls: the same record bytes,
+    chunk message index and statistics written straight into the writer's open chunk.
+
+    The recorder's CPU per message was mostly the mcap writer's (a ``Message`` object, six
+    ``struct.pack`` calls, two seeks per record). This reaches into mcap 1.6's private state, so
+    ``attach`` checks it is there and returns None otherwise (then ``add_message`` is used).
+    """
+
+    def __init__(self, writer: Writer) -> None:
+        self._stats = writer._Writer__statistics  # noqa: SLF001 - see the class docstring
+        self._chunks = writer._Writer__chunk_builder  # noqa: SLF001
+        self._maybe_finish_chunk = writer._Writer__maybe_finalize_chunk  # noqa: SLF001
+
+    @classmethod
+    def attach(cls, writer: Writer) -> _FastMessages | None:
+        try:
+            fast = cls(writer)
+            chunks = fast._chunks
+            ok = (chunks is not None and hasattr(chunks.record_writer, "_buffer") and isinstance(chunks.message_indices, dict)
+                  and hasattr(fast._stats, "channel_message_counts"))
+        except AttributeError:
+            return None
+        return fast if ok else None
+
+    def add(self, cid: int, seq: int, log_ns: int, pub_ns: int, data: bytes) -> None:
+        cb = self._chunks
+        buf = cb.record_writer._buffer  # noqa: SLF001 - replaced at every chunk end: looked up each time
+        offset = buf.tell()
+        if cb.num_messages == 0 or log_ns < cb.message_start_time:
+            cb.message_start_time = log_ns
+        if log_ns > cb.message_end_time:
+            cb.message_end_time = log_ns
+        index = cb.message_indices.get(cid)
+        if index is None:
+            index = cb.message_indices[cid] = MessageIndex(channel_id=cid, records=[])
+        index.records.append((log_ns, offset))
+        cb.num_messages += 1
+        buf.write(_MESSAGE_HEAD.pack(0x05, 22 + len(data), cid, seq, log_ns, pub_ns))
+        buf.write(data)
+        st = self._stats
+        if st.message_count == 0 or log_ns < st.message_start_time:
+            st.message_start_time = log_ns
+        if log_ns > st.message_end_time:
+            st.message_end_time = log_ns
+        st.channel_message_counts[cid] += 1
+        st.message_count += 1
+        self._maybe_finish_chunk()
+
+
 _scene_encoder = msgspec.json.Encoder()
 _KEY_CACHE = 65536
 _U64_MAX = 2**64 - 1
@@ -148,6 +203,7 @@ class Recorder:
         self._writer = Writer(self._file, chunk_size=chunk_bytes, compression=CompressionType.ZSTD, enable_data_crcs=True)
         self._writer.start(profile="", library=f"zflock {zflock.__version__}")
         self._writer.add_metadata(METADATA_NAME, info.as_metadata())
+        self._fast = _FastMessages.attach(self._writer)
         self._flush_interval_s = flush_interval_s
         self._last_flush = time.monotonic()
         self._schemas: dict[str, int] = {}
@@ -195,7 +251,10 @@ class Recorder:
             self.late[topic] = self.late.get(topic, 0) + 1
         self._last_log[cid] = log_time_ns
         pub = time.time_ns() if publish_time_ns is None else _clamp(publish_time_ns)
-        self._writer.add_message(cid, log_time=log_time_ns, data=payload, publish_time=pub, sequence=seq)
+        if self._fast is not None:
+            self._fast.add(cid, seq, log_time_ns, pub, payload)
+        else:
+            self._writer.add_message(cid, log_time=log_time_ns, data=payload, publish_time=pub, sequence=seq)
         self.counts[topic] = self.counts.get(topic, 0) + 1
         now = time.monotonic()
         if now - self._last_flush >= self._flush_interval_s:
@@ -246,6 +305,29 @@ class Recorder:
                     self._scene.odom(msg)
                 elif t is protocol.Graph:
                     scene = self._scene.graph(msg, log_ns)
+                    if scene is not None:
+                        self._add(self._scene_topic, SCENE_SCHEMA_NAME, scene_update_schema_bytes(), _scene_encoder.encode(scene), log_ns, publish_time_ns)
+        except OSError as exc:
+            raise RecordingError(f"cannot write {self.path}: {exc}") from exc
+        finally:
+            self._exit()
+
+    def write_bytes(self, topic: str, t: type, payload: bytes, t_ns: int, robot: int | None = None, publish_time_ns: int | None = None) -> None:
+        """Record a message's wire bytes, undecoded, on ``topic`` (a ``keys.channel``) as a message of type ``t`` at ``t_ns``.
+
+        The recorder's way: it checked only the envelope; ``robot`` is the id the key named (an
+        odometry's, for the scene, which decodes what it draws when it draws it).
+        """
+        log_ns = _clamp(self.info.epoch_ns + t_ns)
+        if not self._enter():
+            return
+        try:
+            self._add(topic, SCHEMA_PREFIX + t.__name__, schema_for(t), payload, log_ns, publish_time_ns)
+            if self._scene is not None:
+                if t is protocol.Odometry:
+                    self._scene.odom_raw(robot, payload)
+                elif t is protocol.Graph:
+                    scene = self._scene.graph_raw(t_ns, payload, log_ns)
                     if scene is not None:
                         self._add(self._scene_topic, SCENE_SCHEMA_NAME, scene_update_schema_bytes(), _scene_encoder.encode(scene), log_ns, publish_time_ns)
         except OSError as exc:
