@@ -16,7 +16,7 @@ from typing import NamedTuple
 import numpy as np
 
 from zflock import protocol
-from zflock.agent import control
+from zflock.agent import control, robust
 from zflock.config import Scenario
 
 _by_id = operator.attrgetter("id")
@@ -40,6 +40,7 @@ class Decision(NamedTuple):
     neighbour_ticks: list[int]
     obstacles: list[int]  # obstacles whose agents were used
     theta_ref: float
+    clamped: bool = False  # robust controller: its clamp cut u or tau (agent/robust.py, mechanism 4)
 
 
 def agents_to_arrays(agents: Sequence[protocol.ProjectionAgent]) -> control.ProjectionAgents:
@@ -62,11 +63,23 @@ class Brain:
         self.v_r = scn.leader.v_r if scn.leader is not None else 0.0
         self.edges: set[int] = set()
         self.started = False
+        # "plain": the paper's law as is, one state per neighbour taken as q_j(t) now. "robust"
+        # ([controller] kind, agent/robust.py has the long form and the measurements), around the same laws:
+        # 1. memory with a TTL: on a lossy radio a neighbour lost for one tick keeps entering the laws
+        #    (plain drops it from that command), an older late state never replaces a newer one;
+        # 2. extrapolation to odom.t_ns (unicycle arc): a late state is used where the neighbour is now;
+        # 3. so the edge rule sees a silent neighbour at its extrapolated distance with `was` kept: an
+        #    edge at R - eps2 <= r < R survives a missing tick (plain loses it for good, rule 3);
+        # 4. a clamp to the theorem's bounds: whatever arrives, a command stays within them.
+        ctl = scn.controller
+        self.memory = robust.RobustMemory.for_scenario(scn, ctl.ttl) if ctl.kind == "robust" else None
 
     def reset(self) -> None:
         """Forget the graph (a restarted robot starts its graph afresh)."""
         self.edges.clear()
         self.started = False
+        if self.memory is not None:
+            self.memory.clear()
 
     def decide(
         self,
@@ -74,8 +87,16 @@ class Brain:
         neighbours: Sequence[protocol.RobotState],
         agents: Sequence[protocol.ProjectionAgent],
     ) -> Decision:
-        """Commands for ``odom`` from one state per neighbour (any order) and the sensed agents."""
+        """Commands for ``odom`` from one state per neighbour (any order) and the sensed agents.
+
+        Robust: the states taken in join the neighbour memory, and the remembered ones within its
+        TTL, extrapolated to ``odom.t_ns``, are the neighbours (mechanisms 1-3); the commands are
+        clamped to the theorem's bounds (mechanism 4).
+        """
         p = self.params
+        if self.memory is not None:
+            self.memory.update(neighbours, odom.t_ns)
+            neighbours = self.memory.neighbours_at(odom.t_ns)
         nbs = sorted((s for s in neighbours if s.id != self.id), key=_by_id)
         nb = np.array([(s.x, s.y, s.theta, s.v) for s in nbs], dtype=float).reshape(-1, 4)  # (E0, 4)
         q = np.array([[odom.x, odom.y]])  # (1, 2)
@@ -112,11 +133,7 @@ class Brain:
             v_r=self.v_r,
             p=p,
         )
-        return Decision(
-            float(cmd.u[0]),
-            float(cmd.tau[0]),
-            [s.id for s in used],
-            [s.tick for s in used],
-            [g.obstacle for g in agents],
-            float(cmd.theta_ref[0]),
-        )
+        u, tau, clamped = float(cmd.u[0]), float(cmd.tau[0]), False
+        if self.memory is not None:
+            u, tau, clamped = self.memory.clamp(u, tau, robust.feedforward(agents))
+        return Decision(u, tau, [s.id for s in used], [s.tick for s in used], [g.obstacle for g in agents], float(cmd.theta_ref[0]), clamped)

@@ -205,6 +205,8 @@ class Robot:
         t0 = time.perf_counter_ns()
         d = self.brain.decide(odom, neighbours, agents)
         compute = time.perf_counter_ns() - t0
+        if d.clamped:  # the robust controller cut a command to the theorem's bounds (agent/robust.py)
+            self.counters["clamped"] = self.counters.get("clamped", 0) + 1
         run, rid, k, t_ns = self.run, self.id, odom.tick, odom.t_ns
         self.cmd_pub.put(
             protocol.encode(

@@ -185,8 +185,9 @@ class RobustMemory:
         moving = [s for s in used if s.t_ns != now_ns]
         if not moving:
             return used
-        a = np.array([(s.x, s.y, s.theta, s.v, s.w, (now_ns - s.t_ns) * 1e-9) for s in moving], dtype=float)
-        x, y, th = propagate(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5])
+        # Rows of one quantity, contiguous: numpy's sin/cos then take the loop world.sim's (N,) arrays take.
+        a = np.array([(s.x, s.y, s.theta, s.v, s.w, (now_ns - s.t_ns) * 1e-9) for s in moving], dtype=float).T.copy()
+        x, y, th = propagate(a[0], a[1], a[2], a[3], a[4], a[5])
         new = {s.id: msgspec.structs.replace(s, x=float(x[i]), y=float(y[i]), theta=float(th[i]), t_ns=now_ns) for i, s in enumerate(moving)}
         return [new.get(s.id, s) for s in used]
 

@@ -367,3 +367,19 @@ def test_bench_analyze_prints_its_table_in_a_tiny_mode(capsys):
              "bytes on disk per robot-tick", f"Recorder.write throughput ({2000 * 7} msgs", "recorder chunks: messages per chunk"]
     assert len(rows) == len(names) and all(r.startswith(n) for r, n in zip(rows, names)), rows
     assert rows[1].split()[-2:] == ["True", "True"], rows[1]
+
+
+@pytest.mark.parametrize("kind", ["plain", "robust"])
+def test_analyze_says_which_controller_ran(tmp_path, kind):
+    """The controller comes from the recording's scenario: text and --json. Mutants killed: the
+    kind hard-coded, read from the default scenario instead of the recording's."""
+    from zflock.config import to_toml, with_overrides
+
+    path = tmp_path / "s.toml"
+    path.write_text(to_toml(with_overrides(load_scenario("paper-free"), controller=kind, duration=0.5)))
+    r = zflock("sim", str(path), "--out", str(tmp_path / "runs"))
+    assert r.returncode == 0, r.stderr
+    mcap = next((tmp_path / "runs").glob("*/run.mcap"))
+    text = zflock("analyze", str(mcap))
+    doc = json.loads(zflock("analyze", "--json", str(mcap)).stdout)
+    assert f"controller {kind}," in text.stdout.splitlines()[0] and doc["controller"] == kind, (kind, text.stdout[:300], doc.get("controller"))

@@ -50,6 +50,14 @@ from zflock.layouts import circles_positions, initial_state
         ("[faults]\ndelay_ms = 50.0", ["faults.delay_ms", "faults.delay_ticks"]),  # lockstep counts ticks
         ('[runtime]\nmode = "realtime"\n[faults]\njitter_ticks = 2', ["faults.jitter_ticks", "faults.jitter_ms"]),
         ("[faults]\nsenders = [15]", ["faults.senders", "[15]"]),
+        ('[controller]\nkind = "fancy"', ["$.controller.kind", "fancy"]),
+        ("[controller]\nttl = 0.0", ["$.controller.ttl", "> 0"]),
+        ("[controller]\nttl = nan", ["$.controller.ttl"]),
+        ("[controller]\nwindow = 3", ["window", "$.controller"]),
+        # a robust TTL not above the oldest a state can arrive: (1 + 99) ticks of 0.01 s = 1.0 s
+        ('[controller]\nkind = "robust"\n[faults]\ndelay_ticks = 99', ["controller.ttl 1.0", "1.000 s old"]),
+        ('[controller]\nkind = "robust"\nttl = 0.1\n[faults]\ndelay_ticks = 5\njitter_ticks = 2\nreorder = 0.1', ["controller.ttl 0.1", "0.100 s old"]),
+        ('[runtime]\nmode = "realtime"\n[controller]\nkind = "robust"\nttl = 0.5\n[faults]\ndelay_ms = 490.0', ["controller.ttl 0.5", "0.510 s old"]),
     ],
 )
 def test_bad_scenarios_are_refused_naming_the_key(text, names):
@@ -198,3 +206,48 @@ def test_fault_settings_from_the_command_line():
     for bad, needle in (["loss"], "KEY=VALUE"), (["loss=abc"], "TOML value"), (["lose=0.1"], "lose"), (["loss=2"], "$.faults.loss"):
         with pytest.raises(ScenarioError, match=needle.replace("$", r"\$")):
             config.with_faults(scn, bad)
+
+
+def test_controller_is_plain_by_default_and_left_out_of_the_toml():
+    """The paper's scenarios run the plain law and their TOML (a recording's metadata) has no
+    [controller] table; a robust one round-trips with its TTL. Kills: a default table written into
+    every recording, kind or ttl lost on the way, a robust scenario written as plain."""
+    for name in config.builtin_names():
+        scn = load_scenario(name)
+        assert scn.controller == config.Controller() and "[controller]" not in to_toml(scn), f"{name}: {scn.controller}"
+    scn = parse_scenario('[controller]\nkind = "robust"\nttl = 0.25\n')
+    again = parse_scenario(to_toml(scn))
+    assert again == scn and (again.controller.kind, again.controller.ttl) == ("robust", 0.25), to_toml(scn)
+
+
+def test_robust_ttl_check_is_against_the_faults_and_only_for_robust():
+    """Just above the oldest arrival is accepted; the plain law has no TTL, so any delay passes.
+    Kills: `>` for `>=` (1.0 s accepted above), the check applied to plain, the reorder hold or
+    jitter left out of the age, realtime's wall ms not scaled by time_scale."""
+    ok = {
+        "lockstep, 99 ticks old": '[controller]\nkind = "robust"\n[faults]\ndelay_ticks = 98',
+        "plain, 10 s late": "[faults]\ndelay_ticks = 999",
+        "realtime 0.49 s": '[runtime]\nmode = "realtime"\n[controller]\nkind = "robust"\nttl = 0.5\n[faults]\ndelay_ms = 470.0',
+    }
+    for what, text in ok.items():
+        assert parse_scenario(text, what).faults is not None, what
+    scaled = '[runtime]\nmode = "realtime"\ntime_scale = 2.0\n[controller]\nkind = "robust"\nttl = 0.5\n[faults]\ndelay_ms = 240.0'
+    with pytest.raises(ScenarioError, match="0.500 s old"):  # 240 wall ms at 2x = 0.48 simulated s, + 0.02
+        parse_scenario(scaled, "scaled")
+    for extra in ("jitter_ticks = 1", "reorder = 0.5"):  # 98 ticks + 1 jitter / + a 2-tick hold
+        with pytest.raises(ScenarioError, match="controller.ttl"):
+            parse_scenario(f'[controller]\nkind = "robust"\n[faults]\ndelay_ticks = 98\n{extra}', extra)
+
+
+def test_controller_override():
+    """``with_overrides(controller=...)``: kind set, ttl kept, checked like a file. Kills: the
+    override ignored, the table replaced (ttl lost), an unknown kind accepted."""
+    scn = parse_scenario("[controller]\nttl = 0.3\n")
+    robust = with_overrides(scn, controller="robust")
+    assert (robust.controller.kind, robust.controller.ttl) == ("robust", 0.3), robust.controller
+    assert with_overrides(robust, controller="plain").controller.kind == "plain"
+    with pytest.raises(ScenarioError, match=r"\$.controller.kind"):
+        with_overrides(scn, controller="fancy")
+    late = parse_scenario("[controller]\nttl = 0.3\n[faults]\ndelay_ticks = 50\n")  # plain: fine; robust: 0.51 s old > ttl
+    with pytest.raises(ScenarioError, match="controller.ttl 0.3"):
+        with_overrides(late, controller="robust")

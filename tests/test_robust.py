@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from zflock import protocol
 from zflock.agent import robust
 from zflock.agent.brain import Brain
-from zflock.config import LawParams, Leader, Obstacle, Scenario, load_scenario
+from zflock.config import Controller, LawParams, Leader, Obstacle, Scenario, load_scenario
 
 DT_NS = 10_000_000  # a 0.01 s tick
 NO_LIMIT = robust.CommandBounds(math.inf, math.inf, math.inf)
@@ -314,3 +314,27 @@ def test_memory_is_the_newest_state_within_ttl_propagated(updates, ttl_ticks, la
     for g, s in zip(got, want):
         x, y, th = robust.propagate(s.x, s.y, s.theta, s.v, s.w, (now - s.t_ns) * 1e-9)
         assert np.allclose((g.x, g.y, g.theta), (x, y, th), rtol=0, atol=1e-12) and g.t_ns == now, f"{s} at {now}: {g}"
+
+
+# --------------------------------------------------------------------------- the Brain runs what the scenario selects
+
+
+def test_brain_runs_the_controller_the_scenario_selects():
+    """Mutants: Brain ignoring [controller] (no memory, no clamp), ``reset`` keeping the memory (a
+    rejoined robot would use states of long ago), ``Decision.clamped`` never set, the clamp applied
+    to the plain law."""
+    robust_scn = Scenario(controller=Controller(kind="robust", ttl=0.05))
+    plain, brain = Brain(0, Scenario()), Brain(0, robust_scn)
+    assert plain.memory is None and brain.memory is not None and brain.memory.ttl_ns == 50_000_000, "memory by kind and ttl"
+    # Robot 1 at 5.5 m: an edge by rule 1 at tick 1, silent at tick 2 (its state of tick 0 is 0.02 s old then).
+    first = [state(1, 0, x=5.5)]
+    got = {name: [b.decide(odom(1), first, []).neighbours, b.decide(odom(2), [], []).neighbours] for name, b in (("plain", plain), ("robust", brain))}
+    assert got == {"plain": [[1], []], "robust": [[1], [1]]}, f"edges at ticks 1, 2 with robot 1 silent at tick 2: {got}"
+    brain.reset()
+    assert brain.decide(odom(3), [], []).neighbours == [], "after reset a remembered neighbour was still used"
+    # A neighbour heading 50 rad away: the heading law's consensus term exceeds the theorem's bound.
+    far = [state(1, 3 * DT_NS, x=2.0, theta=50.0)]
+    b = robust.command_bounds(robust_scn)
+    d, p = brain.decide(odom(4), far, []), plain.decide(odom(4), far, [])
+    assert abs(p.tau) > b.tau and not p.clamped, f"plain: {p} (bound {b.tau})"
+    assert d.clamped and abs(d.tau) == b.tau and abs(d.u) <= b.u, f"robust: {d} (bounds {b})"

@@ -13,11 +13,13 @@ import pytest
 from helpers import by_tick, lasting, paper, read_recording, record_sim, zflock
 from mcap.reader import make_reader
 
-from zflock.agent import control
+from zflock import config, protocol
+from zflock.agent import control, robust
+from zflock.agent.brain import Brain
 from zflock.config import load_scenario, parse_scenario, to_toml
 from zflock.errors import ScenarioError
 from zflock.layouts import State, initial_state
-from zflock.world import sim
+from zflock.world import sim, tick
 from zflock.world.goals import GoalTracker, check_precondition, goals_table
 
 # A small flock that exercises everything the model has: two obstacles sensed for hundreds of
@@ -100,6 +102,54 @@ def test_equals_a_per_robot_brain_loop(brain_reference, tmp_path):
     used = np.abs(u) / np.maximum(bound_u, 1e-300)
     assert used.max() <= 1 + 1e-12, f"u beyond the paper's per-robot bound at (tick, robot) {np.unravel_index(used.argmax(), used.shape)}: {used.max()}"
     assert used.max() > 0.3, f"the scenario should come near the per-robot u bound: at most {used.max():.3f} of it"
+
+
+def robust_brain_loop(scn, ticks: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """N ``Brain``s as lockstep robots on a perfect radio: the world's own messages (``world.tick``:
+    agents, odometry, limits, RK4), every other robot's tick k-1 state with its true ``t_ns`` (tick 0:
+    the tick-0 states). (K, N, 5) states, (K, N) tau, and how many commands the clamp cut."""
+    n, dt = scn.robots, scn.timing.dt
+    st, applied, obstacles = initial_state(scn), tick.nothing_applied(n), tick.Obstacles(scn)
+    brains = [Brain(i, scn) for i in range(n)]
+    prev, traj, taus, cut = None, [], [], 0
+    for k in range(ticks):
+        t_ns = tick.tick_time_ns(k, dt)
+        betas, odoms = tick.robot_messages("r", k, t_ns, st, applied, obstacles.sense(st, applied.u))
+        now = [protocol.RobotState(run="r", tick=k, t_ns=t_ns, id=o.id, x=o.x, y=o.y, theta=o.theta, v=o.v, w=o.w) for o in odoms]
+        heard = now if prev is None else prev
+        u, tau = np.zeros(n), np.zeros(n)
+        for i, od in enumerate(odoms):
+            d = brains[i].decide(od, [s for s in heard if s.id != i], betas[i].agents if i in betas else [])
+            u[i], tau[i], cut = d.u, d.tau, cut + d.clamped
+        traj.append(np.stack(st, axis=1))
+        taus.append(tau)
+        prev = now
+        st, applied = tick.step(st, u, tau, scn.limits, dt)
+    return np.array(traj), np.array(taus), cut
+
+
+@pytest.mark.parametrize("headings", ["[-3.14, 3.14]", "[-20.0, 20.0]"], ids=["eq-check", "wide-headings"])
+def test_robust_controller_equals_robust_brains(headings):
+    """``[controller] kind = "robust"``: the vectorised sim is N robust Brains (extrapolated
+    neighbours, clamped commands). Wide continuous headings make the plain heading law exceed the
+    theorem's tau bound, so the clamp works (also while sensing: its feed-forward allowance).
+    Kills: sim ignoring the kind (plain trajectory), extrapolating by the wrong dt or sign, not
+    clamping or clamping to the wrong bound, a feed-forward summed in another order."""
+    text = EQ_TOML.replace("theta_range = [-3.14, 3.14]", f"theta_range = {headings}") + '[controller]\nkind = "robust"\n'
+    scn = parse_scenario(text)
+    ref, ref_tau, cut = robust_brain_loop(scn, scn.ticks)
+    res = sim.simulate(scn, keep_trajectory=True)
+    diff = float(np.max(np.abs(res.trajectory - ref)))
+    assert diff <= 1e-12, f"{scn.name} headings {headings} seed={scn.seed}: robust sim vs robust Brains differ by {diff}"
+    plain = sim.simulate(msgspec.structs.replace(scn, controller=config.Controller()), keep_trajectory=True)
+    moved = float(np.max(np.abs(plain.trajectory - ref)))
+    assert moved > 1e-6, f"headings {headings}: robust and plain trajectories differ by only {moved}"
+    bound = res.goals.bound_tau  # the theorem's, without the feed-forward term
+    if headings == "[-20.0, 20.0]":
+        assert cut > 0 and plain.goals.max_abs_tau > 1.5 * bound, f"wide headings: {cut} clamped, plain max |tau| {plain.goals.max_abs_tau} vs {bound}"
+        cap = bound + robust.command_bounds(scn).feedforward  # the clamp's limit at most: bound + the capped feed-forward
+        assert res.goals.max_abs_tau <= cap, f"wide headings, robust: max |tau| {res.goals.max_abs_tau} above {cap}"
+        assert float(np.max(np.abs(ref_tau))) == pytest.approx(res.goals.max_abs_tau, rel=1e-12), "the Brains' max |tau|"
 
 
 def test_first_tick_uses_the_t0_states_by_rule_one_and_the_second_keeps_them():

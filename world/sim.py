@@ -1,7 +1,9 @@
 """The whole flock in one process, vectorised over robots: what N ``Brain``s and the world do in lockstep.
 
 Each tick k models ARCHITECTURE.md's information model exactly, with directed edge arrays
-sorted by (owner, neighbour id) and a per-robot ``started`` flag standing in for N ``Brain``s.
+sorted by (owner, neighbour id) and a per-robot ``started`` flag standing in for N ``Brain``s;
+with ``[controller] kind = "robust"`` the neighbours' states are extrapolated to t_k and the
+commands clamped as the robots' ``RobustMemory`` does (``[faults]`` are not modelled: a perfect radio).
 
 The candidate pairs come from a Verlet list (cell-list search with cutoff R + skin, rebuilt
 only when the robots have moved far enough for a pair outside it to come within R), so a step
@@ -22,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from zflock import keys, protocol
-from zflock.agent import control
+from zflock.agent import control, robust
 from zflock.config import LawParams, Scenario
 from zflock.errors import ScenarioError
 from zflock.layouts import State, initial_state
@@ -228,15 +230,23 @@ class _Flock:
         if scn.leader is not None:
             self.is_leader[scn.leader.id] = True
         self.v_r = scn.leader.v_r if scn.leader is not None else 0.0
+        # [controller] kind = "robust" as N Brains run it in lockstep on a perfect radio: each
+        # neighbour's tick k-1 state always arrives, so the memory holds exactly it (its TTL never
+        # matters), extrapolated to t_k (mechanisms 1-3), and the commands are clamped (mechanism 4).
+        self.bounds = robust.command_bounds(scn) if scn.controller.kind == "robust" else None
 
     def decide(
-        self, state: State, prev: State | None, t_ns: int, applied: Clipped
+        self, state: State, prev: State | None, t_ns: int, applied: Clipped, prev_t_ns: int = 0
     ) -> tuple[tick.Sensed, control.Commands, np.ndarray, np.ndarray, bool]:
         """Tick k's agents, commands, directed edges src -> dst and whether an edge of tick k-1 is gone."""
         p = self.p
         t = t_ns * 1e-9
         q = state.q
         sensed = self.obstacles.sense(state, applied.u, q)
+        if self.bounds is not None and prev is not None:
+            # RobustMemory.neighbours_at: the state of t_{k-1} propagated by (t_k - t_{k-1}) * 1e-9 s.
+            x, y, theta = robust.propagate(prev.x, prev.y, prev.theta, prev.v, prev.w, (t_ns - prev_t_ns) * 1e-9)
+            prev = State(x, y, theta, prev.v, prev.w)
         src, dst, offset, removed = self.graphs.step(state, prev)
         nb = prev if prev is not None else state  # k = 0: the neighbours' tick-0 states
         cmd = control.commands(
@@ -257,7 +267,20 @@ class _Flock:
             p=p,
             nb_offset=offset,
         )
+        if self.bounds is not None:
+            cmd = _clamped(cmd, sensed, self.bounds, state.x.size)
         return sensed, cmd, src, dst, removed
+
+
+def _clamped(cmd: control.Commands, sensed: tick.Sensed, b: robust.CommandBounds, n: int) -> control.Commands:
+    """``robust.clamp`` of every robot's command at once, its feed-forward the mean theta'' of its agents
+    (``robust.feedforward``: summed in agent order, as the law's ``obstacle_mean``)."""
+    count = np.bincount(sensed.owner, minlength=n)
+    ff = np.abs(np.bincount(sensed.owner, weights=sensed.agents.theta_ddot, minlength=n) / np.maximum(count, 1))
+    tau_lim = b.tau + np.where(np.isfinite(ff), np.minimum(ff, b.feedforward), b.feedforward)
+    u = np.where(np.isfinite(cmd.u), np.clip(cmd.u, -b.u, b.u), 0.0)
+    tau = np.where(np.isfinite(cmd.tau), np.clip(cmd.tau, -tau_lim, tau_lim), 0.0)
+    return cmd._replace(u=u, tau=tau)
 
 
 def _start(scn: Scenario, run: str) -> tuple[State, Precondition]:
@@ -302,7 +325,7 @@ def simulate(
         if stop is not None and stop():
             break
         t_ns = tick_time_ns(k, dt)
-        sensed, cmd, src, dst, removed = flock.decide(state, prev, t_ns, applied)
+        sensed, cmd, src, dst, removed = flock.decide(state, prev, t_ns, applied, tick_time_ns(k - 1, dt) if k else 0)
         tracker.update(
             k, t_ns, state, cmd.u, cmd.tau, src, dst,
             beta_theta_ddot=sensed.agents.theta_ddot,

@@ -16,6 +16,7 @@ from typing import Annotated, Literal
 import msgspec
 from msgspec import Meta, Struct
 
+from zflock.controller_conf import Controller, check_ttl
 from zflock.errors import ScenarioError
 from zflock.faults import Faults, with_faults  # noqa: F401 - with_faults re-exported: the [faults] table lives there
 
@@ -199,6 +200,7 @@ class Scenario(_Conf):
     timing: Timing = Timing()
     limits: Limits = Limits()
     runtime: Runtime = Runtime()
+    controller: Controller = Controller()  # "plain" (the paper's law) or "robust" (agent/robust.py)
     arena: Arena = Arena()
     leader: Leader | None = None
     obstacles: list[Obstacle] = []
@@ -213,6 +215,8 @@ class Scenario(_Conf):
         _check_in_arena(self)
         if self.faults is not None:
             self.faults.check(self.runtime.mode, n)
+        rt = self.runtime
+        check_ttl(self.controller, self.faults, rt.mode, self.timing.dt, rt.time_scale, rt.control_hz)
 
     @property
     def ticks(self) -> int:
@@ -289,13 +293,14 @@ def with_overrides(
     robots: int | None = None,
     duration: float | None = None,
     mode: str | None = None,
+    controller: str | None = None,
 ) -> Scenario:
-    """Apply the command line's ``--seed``/``--robots``/``--duration``/``--mode``; validated like a file.
+    """Apply the command line's ``--seed``/``--robots``/``--duration``/``--mode``/``--controller``; validated like a file.
 
     The changed tree goes back through ``msgspec.convert``, which checks every constraint and
     ``__post_init__`` rule a TOML file meets (no text round trip).
     """
-    if seed is robots is duration is mode is None:
+    if seed is robots is duration is mode is controller is None:
         return _at_least_one_tick(scn)
     tree = msgspec.to_builtins(scn)
     if seed is not None:
@@ -314,6 +319,8 @@ def with_overrides(
         tree["timing"]["duration"] = duration
     if mode is not None:
         tree["runtime"]["mode"] = mode
+    if controller is not None:  # plain | robust; a bad kind is refused by convert, naming the key
+        tree["controller"]["kind"] = controller
     try:
         scn = msgspec.convert(tree, Scenario)
     except msgspec.ValidationError as exc:  # e.g. a leader id beyond the new robot count
@@ -334,8 +341,14 @@ def load_scenario(name_or_path: str | Path, **overrides: object) -> Scenario:
 
 
 def to_toml(scn: Scenario) -> str:
-    """The full scenario as TOML (recorded in every MCAP file; ``load`` of it gives ``scn`` back)."""
-    return _toml_dump(msgspec.to_builtins(scn))
+    """The full scenario as TOML (recorded in every MCAP file; ``load`` of it gives ``scn`` back).
+
+    A default ``[controller]`` (plain) is left out, as a perfect radio's ``[faults]`` is: the paper's
+    scenarios and their recordings' metadata read as they did before the table existed."""
+    tree = msgspec.to_builtins(scn)
+    if scn.controller == Controller():
+        del tree["controller"]
+    return _toml_dump(tree)
 
 
 def _toml_value(v: object) -> str:

@@ -52,6 +52,7 @@ class Analysis:
         out = msgspec.to_builtins(self.goals)
         out["precondition"] = msgspec.to_builtins(self.precondition)
         out["scenario"] = self.replay.scn.name
+        out["controller"] = self.replay.scn.controller.kind
         out["seed"] = self.replay.rec.info.seed
         out["recording"] = self.recording_info()
         out["comm"] = self.comm
@@ -72,7 +73,8 @@ def analyze(path: str | Path, *, progress: bool = False) -> Analysis:
 
 def report(a: Analysis, verbose: bool = False) -> str:
     info = a.recording_info()
-    lines = [f"{info['path']}: run {info['run']!r} ({info['mode']}), scenario {info['scenario']!r}, seed {info['seed']}"]
+    ctl = a.replay.scn.controller.kind
+    lines = [f"{info['path']}: run {info['run']!r} ({info['mode']}), scenario {info['scenario']!r}, controller {ctl}, seed {info['seed']}"]
     if info["truncated"]:
         lines.append(f"WARNING: {info['note']}; analysed up to the last complete chunk")
     if info["corrupt_chunks"]:
