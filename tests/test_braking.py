@@ -297,7 +297,7 @@ def test_realtime_robot_frozen_for_5_s_is_braked_and_shown_by_the_analysis(tmp_p
     (v held for 500 ticks, nothing reported), the stale window off by a factor 2 either way
     (first braked tick a + 301 or a + 76, 2.0 or 4.25 s), fresh robots braked."""
     scn = load_scenario("paper-free")
-    path = write_scenario(tmp_path / "rt.toml", scn, duration=12.0, mode="realtime", stale_after=1.5)
+    path = write_scenario(tmp_path / "rt.toml", scn, duration=12.0, mode="realtime", stale_after=1.5, brake_after=1.5)
     hz = scn.runtime.world_hz
     window = round(1.5 * hz)
     launcher = _launch(tmp_path, path, 6)

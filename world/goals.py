@@ -215,7 +215,7 @@ class GoalTracker:
         self.d_min = min(self.d_min, dm)
         if dm < p.r0:
             self.collisions += 1
-        if self.obs_r.size:
+        if self.obs_r.size and q.shape[0]:  # a tick at which no robot counts (all braked) has no clearance
             d = q[:, None, :] - self.obs_c[None, :, :]
             surf = np.hypot(d[..., 0], d[..., 1]) - self.obs_r[None, :]
             c = float(surf.min())

@@ -13,8 +13,8 @@ its ``CommandGate`` too); a refused one is counted as ``cmd_<reason>``, per send
 A robot is a liveliness token (``keys.alive_robot``) that has commanded (``world.members``); one
 that dies (its token's DELETE arrives within milliseconds) or, in lockstep, sends no command
 within ``runtime.robot_timeout`` is dropped from the wait. A robot without a fresh command (none
-at this tick in lockstep; realtime: its latest older than ``runtime.stale_after``, the
-``CommandGate``'s window) is braked (``tick.world_commands``): its body comes to rest, the
+at this tick in lockstep; realtime: its latest older than ``runtime.brake_after``, at least
+the ``CommandGate``'s window) is braked (``tick.world_commands``): its body comes to rest, the
 graph message lists it in ``braked``, and its odometry keeps being published, so a restarted
 process picks up there.
 
@@ -89,6 +89,7 @@ class World:
         self.plausible = Plausible(scn)
         rt = scn.runtime
         self.gate = CommandGate(max(1, round(rt.stale_after / self.dt)), rt.control_hz * rt.time_scale)
+        self.brake_window = max(self.gate.window, round(rt.brake_after / self.dt))
         self.robot_timeout = rt.robot_timeout
         self.obstacles = tick.Obstacles(scn)
         self.live = Liveness(self.n)
@@ -294,7 +295,7 @@ class World:
                 latest.pop(i, None)
             self.publish_tick()
             self._latest_commands(latest)
-            self._step(latest, k - self.gate.window)  # stale exactly when the gate would refuse it
+            self._step(latest, k - self.brake_window)  # runtime.brake_after: a late robot's last command holds till then
             self._tick_done()
 
     def _latest_commands(self, latest: dict[int, protocol.Command]) -> None:

@@ -131,6 +131,10 @@ class Runtime(_Conf):
     cell_size: Positive = 4.0  # side of a key-space grid cell [m]
     subscribe_margin: NonNegative = 2.0  # cells cover range + margin; re-subscribe after margin/2 [m]
     stale_after: Positive = 0.5  # realtime: a neighbour state older than this is ignored [s]
+    # Realtime: the world brakes a robot whose latest command is older than this [s]; not
+    # stale_after: on 2 loaded cores commands lag up to ~1.4 s, and braking at 0.5 s stopped
+    # bodies mid-flock (min distance 0.96 < r0 in the obstacle study).
+    brake_after: Positive = 2.0
     # Lockstep: a robot whose command has not come within this many wall seconds is declared dead
     # (braked to rest by the world, world.tick.world_commands) and the run goes on. Well above the robots' 1 s wait for a dead
     # neighbour, and above the stall of robots starved by a 10,000 msg/s flood on 2 cores (3 s seen).
