@@ -76,6 +76,15 @@ def _run_with_robots(tmp: Path, run: str, scn_path: Path, robots: int) -> tuple[
     return nodes, world
 
 
+def _summary_and_odom_ticks(path: Path, run: str) -> tuple:
+    """What the ``mcap`` library itself reads of a finished file: its summary, and its odometry ticks in order."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        ticks = [msgspec.json.decode(m.data)["tick"] for _s, _c, m in reader.iter_messages(topics=[keys.channel(keys.odom(run, 0))])]
+    return summary, ticks
+
+
 def test_a_recorder_killed_and_restarted_writes_a_second_part_and_analyze_reads_one_run(tmp_path):
     """SIGKILL of the recorder at tick ~300 of a 15-robot lockstep run, then the same ``zflock record``
     again: run.mcap (truncated) stays, run.part2.mcap goes on to the end; ``zflock analyze`` of the
@@ -171,11 +180,8 @@ def test_a_lost_world_ends_the_recording_after_run_timeout_not_before_and_a_retu
     assert rc == WORLD_LOST_EXIT, f"rc {rc}\n{nodes.log('recorder')}"
     assert timeout_s - 0.2 <= took <= timeout_s + 10, f"the recorder finished {took:.1f} s after the world went (run_timeout {timeout_s} s)"
     assert not open_recording(path).truncated
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        assert summary is not None and summary.chunk_indexes, "no summary or chunk index"
-        ticks = [msgspec.json.decode(m.data)["tick"] for _s, _c, m in reader.iter_messages(topics=[keys.channel(keys.odom(run, 0))])]
+    summary, ticks = _summary_and_odom_ticks(path, run)
+    assert summary is not None and summary.chunk_indexes, "no summary or chunk index"
     assert ticks == [1, 2], f"odometry ticks in the file: {ticks}"
 
 
@@ -202,9 +208,7 @@ def test_a_sigkilled_world_ends_the_recording_within_run_timeout_and_the_file_is
     assert timeout_s <= took <= timeout_s + 15, f"the recorder finished {took:.1f} s after the world's SIGKILL (run_timeout {timeout_s} s)"
     opened = open_recording(path)
     assert not opened.truncated, opened.note
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        assert summary is not None and summary.chunk_indexes and summary.statistics.message_count > 0, "no summary, index or statistics"
-        ticks = {msgspec.json.decode(m.data)["tick"] for _s, _c, m in reader.iter_messages(topics=[keys.channel(keys.odom(run, 0))])}
+    summary, odom_ticks = _summary_and_odom_ticks(path, run)
+    assert summary is not None and summary.chunk_indexes and summary.statistics.message_count > 0, "no summary, index or statistics"
+    ticks = set(odom_ticks)
     assert set(range(51)) <= ticks, f"odometry ticks missing before the kill: {sorted(set(range(51)) - ticks)[:10]}"
