@@ -12,7 +12,9 @@ inbox's ``Screen`` (plausibility, consistency, two senders); each refusal is a c
 Radio faults (the scenario's ``[faults]``, or ``--drop-states P`` as independent loss): between the
 ``Intake`` and the inbox each state goes through this robot's ``faults.Radio``, one seeded link per
 sender: lost (``injected_drop``), delayed (``injected_delay``), held back behind the link's next
-state (``injected_reorder``), delivered twice (``injected_duplicate``). The radio's clock is the
+state (``injected_reorder``), delivered twice (``injected_duplicate``), or cut by a radio partition
+(``injected_partition``). The t = 0 states pass untouched: they are the start handshake, which a
+field system repeats until every robot has its G(0) (the paper's start). The radio's clock is the
 state's own tick in lockstep (a state of tick t is due for command t + 1 + its delay: the same
 for every run of the seed, however the processes are scheduled) and the wall clock in realtime
 (due its delay after its ``sent_ns``, never before it arrived);
@@ -130,7 +132,7 @@ class Receiver:
             if msg.id == me:  # our own id on another's key: never ours (we do not hear ourselves)
                 self.drops.count("state_own_id", key, sender=me)
                 continue
-            if self.radio is not None:
+            if self.radio is not None and msg.tick > 0:  # the t = 0 exchange is the start handshake: not faulted
                 self._on_air(msg, now_ns)
             elif inbox.add(msg, True):  # off its tick, implausible, a jump, a second sender: counted there
                 self.rx.add(msg, now_ns)
@@ -139,16 +141,16 @@ class Receiver:
         if self.lockstep:
             if not self.inbox.on_air(msg):  # off its tick: counted there
                 return
-            fate = self.radio.offer(msg.id, msg, msg.tick)
+            fate = self.radio.offer(msg.id, msg, msg.tick, msg.tick, t_ns=msg.t_ns)
         else:
             # Delay counts from the sending, as a radio's latency does (sent_ns is the sender's wall clock).
-            fate = self.radio.offer(msg.id, msg, now_ns, since=msg.sent_ns)
+            fate = self.radio.offer(msg.id, msg, now_ns, msg.tick, since=msg.sent_ns, t_ns=msg.t_ns)
         self._count(fate)
 
     def _count(self, fate: Fate) -> None:
         # A lost state stays out of the rx log, as on a lossy radio; the others show there as delivered.
         if fate.lost:
-            self.drops.count("injected_drop")
+            self.drops.count("injected_partition" if fate.cut else "injected_drop")
             return
         if fate.delay:
             self.drops.count("injected_delay")
@@ -181,6 +183,8 @@ def radio_of(scn: Scenario, rid: int, drop_states: float = 0.0) -> Radio | None:
     if drop_states:
         f = msgspec.structs.replace(f, loss=drop_states)
     lv = levels(f, scn.runtime.mode)
-    if not lv.active or (f.receivers and rid not in f.receivers):
+    if f.receivers and rid not in f.receivers:
+        lv = faults.Levels()  # no fault into this robot, but the partitions still cut it
+    if not lv.active and not f.partitions:
         return None
-    return Radio(lv, scn.seed, rid, (lambda j: faults.applies(f, rid, j)) if f.senders else None)
+    return Radio(lv, scn.seed, rid, (lambda j: faults.applies(f, rid, j)) if f.senders else None, faults.cuts_of(f))

@@ -26,7 +26,7 @@ def _run(lv: Levels, n: int = N, seed: int = 7, receiver: int = 1, sender: int =
     ln: Link[int] = Link(lv, seed, receiver, sender)
     fates, out = [], []
     for m in range(n):
-        fates.append(ln.offer(m, m * step))
+        fates.append(ln.offer(m, m * step, m))
         out += ln.due(m * step)
     out += ln.due(10**12)
     return fates, out
@@ -53,13 +53,62 @@ def test_links_and_kinds_draw_from_their_own_streams():
     crowd: Radio[int] = Radio(lv, 5, 0)
     lost_alone, lost_crowd = [], []
     for m in range(3000):
-        lost_alone.append(alone.offer(1, m, m).lost)
+        lost_alone.append(alone.offer(1, m, m, m).lost)
         for s in (2, 3, 4):  # other senders in between, each its own link
-            crowd.offer(s, m, m)
-        lost_crowd.append(crowd.offer(1, m, m).lost)
+            crowd.offer(s, m, m, m)
+        lost_crowd.append(crowd.offer(1, m, m, m).lost)
     assert lost_alone == lost_crowd, "link 0 <- 1 lost other messages once links 2..4 existed"
     plus = [f.lost for f in _run(Levels(loss=0.3, duplicate=0.5, jitter=4, reorder=0.2), 3000)[0]]
     assert plus == [f.lost for f in _run(lv, 3000)[0]], "adding duplication, jitter and reordering changed which messages were lost"
+
+
+def test_a_messages_fate_is_keyed_by_its_tick_not_by_what_came_before():
+    """A state's fate depends on (seed, link, tick) only: a robot whose cell subscriptions let in
+    only some of a sender's states, or which first hears it late, draws what one that heard all
+    of them draws. Kills: sequential streams (the draw shifted by any missed message), a burst
+    chain stepped per offered message instead of per tick."""
+    lv = Levels(loss=0.2, p_good_bad=0.05, p_bad_good=0.3, jitter=3, reorder=0.1, duplicate=0.1)
+    every: Link[int] = Link(lv, 3, 1, 2)
+    some: Link[int] = Link(lv, 3, 1, 2)
+    late: Link[int] = Link(lv, 3, 1, 2)
+    kept = set(range(0, 5000, 3)) | set(range(4000, 5000))
+    for t in range(5000):
+        f = every.offer(t, t, t)
+        if t in kept:
+            assert some.offer(t, t, t) == f, f"tick {t}: a link offered every third state drew otherwise"
+        if t >= 4321:
+            assert late.offer(t, t, t) == f, f"tick {t}: a link first offered at tick 4321 drew otherwise"
+
+
+def test_the_numpy_draws_equal_the_scalar_ones_bit_for_bit():
+    """``units`` (world.sim's, all pairs at once) and ``unit`` (a robot's, one link) are one function.
+    Kills: a numpy twin that wraps or rounds otherwise (e.g. float keys, a missed shift)."""
+    rng = np.random.default_rng(11)
+    links = zip(rng.integers(0, 2**40, 60), faults.KINDS * 9, rng.integers(0, 50, 60), rng.integers(0, 50, 60))
+    keys = np.array([faults.prefix(s, k, i, j) for s, k, i, j in links], dtype=np.uint64)
+    for tick in (0, 1, 7, 1023, 1024, 99_999, 2**40 + 3):
+        got = faults.units(keys, tick)
+        want = np.array([faults.unit(int(k), tick) for k in keys])
+        assert np.array_equal(got, want), f"tick {tick}: numpy and scalar draws differ at {np.flatnonzero(got != want)[:5]}"
+        assert ((0 <= got) & (got < 1)).all()
+    assert faults.jitter_of(np.array([0.0, 0.999999, 0.5]), 4).tolist() == [faults.jitter_of(u, 4) for u in (0.0, 0.999999, 0.5)] == [0, 4, 2]
+
+
+def test_a_radio_partition_cuts_exactly_the_links_across_the_group_in_its_window():
+    """Kills: a cut of links inside the group, a cut only one way, a window off by one end."""
+    f = faults.Faults(partitions=[faults.Partition(robots=[1, 2], start_s=1.0, duration_s=0.5)])
+    cuts = faults.cuts_of(f)
+    inside: Radio[int] = Radio(Levels(), 0, 1, cuts=cuts)
+    outside: Radio[int] = Radio(Levels(), 0, 5, cuts=cuts)
+    ns = 1_000_000_000
+    for t_ns, sender, radio, want in [
+        (ns, 3, inside, True), (ns, 2, inside, False), (ns, 1, outside, True), (ns, 4, outside, False),
+        (ns - 1, 3, inside, False), (ns + ns // 2 - 1, 3, inside, True), (ns + ns // 2, 3, inside, False),
+    ]:
+        fate = radio.offer(sender, 0, 0, 0, t_ns=t_ns)
+        assert fate.cut == fate.lost == want, f"{sender} -> {radio.receiver} at {t_ns} ns: cut {fate.cut}, expected {want}"
+    with pytest.raises(ValueError, match="partitions.0..robots"):
+        f.check("lockstep", 2)
 
 
 @pytest.mark.parametrize("p", [0.05, 0.3, 0.7])
@@ -136,10 +185,12 @@ def test_reordering_holds_a_message_behind_the_next_one():
     tol = _tol(p, N)
     assert abs(reordered.mean() - p) < tol, f"reorder {p}: measured {reordered.mean():.4f} (tolerance {tol:.4f})"
     held = {m for m, f in enumerate(fates) if f.held}
-    assert set(msgs[reordered].tolist()) == held, "the reordered deliveries are not the held messages"
+    # A held message with no kept one within its hold (a run of held ones, or the last) expires in order.
+    in_order = {m for m in held if all(k in held for k in range(m + 1, min(m + 5, N - 1) + 1))}
+    assert set(msgs[reordered].tolist()) == held - in_order, "the reordered deliveries are not the held messages"
     # Held with nothing after it: released at its due time + hold, not before.
     ln: Link[str] = Link(Levels(reorder=1.0, hold=5), 1, 0, 0)
-    ln.offer("x", 100)
+    ln.offer("x", 100, 100)
     assert ln.due(104) == [] and ln.due(105) == [("x", 105)], "a held message without a successor: released after hold"
 
 

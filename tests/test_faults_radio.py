@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import math
 
+import msgspec
 import numpy as np
 from helpers import write_scenario
-from test_runtime import trajectory, zflock_run
+from test_runtime import check_equals_sim, trajectory, zflock_run
 
 from zflock.config import load_scenario, with_faults, with_overrides
 from zflock.world.sim import simulate
@@ -61,8 +62,9 @@ def test_lockstep_loss_reordering_duplication_measured_and_repeatable(tmp_path):
     assert _robots(g, "state_wait_timeout") == 0, "a robot waited for a state its radio had lost or held"
     trajs = [trajectory(run / "run.mcap") for _g, run in runs]
     assert np.array_equal(trajs[0], trajs[1]), f"two lockstep runs of seed {scn.seed} with faults differ: not reproducible"
-    ref = simulate(scn, keep_trajectory=True).trajectory
-    assert np.abs(trajs[0][..., :2] - ref[..., :2]).max() > 1e-6, "20 % loss left the flock exactly as zflock sim: the brain never saw a fault"
+    clean = simulate(msgspec.structs.replace(scn, faults=None), keep_trajectory=True).trajectory
+    assert np.abs(trajs[0][..., :2] - clean[..., :2]).max() > 1e-6, "20 % loss left the flock exactly as a perfect radio's: the brain never saw a fault"
+    check_equals_sim(scn, [runs[0][1]], "4 robots, loss 0.2, reorder 0.1, duplicate 0.1")  # zflock sim models the same radio
 
 
 def test_lockstep_burst_loss_and_delay_measured(tmp_path):
@@ -85,6 +87,23 @@ def test_lockstep_burst_loss_and_delay_measured(tmp_path):
     assert c["late_ticks"]["max"] == 4 and all(2 <= p["late_ticks_mean"] <= 4 for p in c["pairs"] if p["deliveries"]), c["late_ticks"]
     assert _robots(g, "state_off_tick") == 0, "a delayed state was refused as off its tick"
     assert _robots(g, "state_wait_timeout") == 0, "a robot waited for a state its radio was holding"
+    check_equals_sim(scn, [_run], "4 robots, Gilbert-Elliott 0.05/0.25, delay 2 + U{0..2} ticks")
+
+
+def test_robust_controller_under_loss_and_a_radio_partition_equals_sim(tmp_path):
+    """The robust memory and a radio partition in real processes are what ``zflock sim`` models
+    (world.sim_radio), and the partition is counted where it cut. Kills: a partition cutting the
+    links inside the group or the world's, a memory the sim keeps otherwise (TTL, extrapolation from
+    the state's own time), a cut window by wall time instead of the states' t_ns."""
+    part = "partitions=[{robots=[0, 1], start_s=0.5, duration_s=1.0}]"
+    path, scn = _scenario(tmp_path, "cut", ["loss=0.3", part], duration=2.5)
+    scn = msgspec.structs.replace(scn, controller=msgspec.structs.replace(scn.controller, kind="robust", ttl=0.3))
+    path = write_scenario(path, scn)
+    g, run = zflock_run(path, tmp_path / "out")
+    check_equals_sim(scn, [run], "4 robots, robust, loss 0.3, robots 0, 1 cut off over [0.5, 1.5) s")
+    cut = {n: c.get("injected_partition", 0) for n, c in g["health"].items() if n.startswith("robot")}
+    # 100 ticks of the window, 2 senders across the cut for each of the 4 receivers (before the loss draw).
+    assert all(v == 200 for v in cut.values()), f"states cut per robot over 100 ticks x 2 senders across: {cut}"
 
 
 def test_realtime_delay_in_wall_ms_on_one_robots_links(tmp_path):

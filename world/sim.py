@@ -3,7 +3,8 @@
 Each tick k models ARCHITECTURE.md's information model exactly, with directed edge arrays
 sorted by (owner, neighbour id) and a per-robot ``started`` flag standing in for N ``Brain``s;
 with ``[controller] kind = "robust"`` the neighbours' states are extrapolated to t_k and the
-commands clamped as the robots' ``RobustMemory`` does (``[faults]`` are not modelled: a perfect radio).
+commands clamped as the robots' ``RobustMemory`` does; with ``[faults]`` the radio is modelled pair by
+pair (``world.sim_radio``: the robots' own keyed fates, inboxes and memories).
 
 The candidate pairs come from a Verlet list (cell-list search with cutoff R + skin, rebuilt
 only when the robots have moved far enough for a pair outside it to come within R), so a step
@@ -23,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from zflock import keys, protocol
+from zflock import faults, keys, protocol
 from zflock.agent import control, robust
 from zflock.config import LawParams, Scenario
 from zflock.errors import ScenarioError
@@ -33,6 +34,7 @@ from zflock.world import tick
 from zflock.world.goals import Goals, GoalTracker, Precondition, check_precondition
 from zflock.world.neighbours import pairs_between
 from zflock.world.physics import Clipped
+from zflock.world.sim_radio import RadioModel
 from zflock.world.tick import TickRecord, tick_time_ns
 
 # Verlet skin [m]: a list built with cutoff R + SKIN stays exact until robots have moved SKIN/2
@@ -234,15 +236,27 @@ class _Flock:
         # neighbour's tick k-1 state always arrives, so the memory holds exactly it (its TTL never
         # matters), extrapolated to t_k (mechanisms 1-3), and the commands are clamped (mechanism 4).
         self.bounds = robust.command_bounds(scn) if scn.controller.kind == "robust" else None
+        # [faults]: every pair's link, inbox and memory, message for message as the robots have them.
+        self.radio = RadioModel(scn) if scn.faults is not None and _faulty(scn.faults) else None
 
     def decide(
-        self, state: State, prev: State | None, t_ns: int, applied: Clipped, prev_t_ns: int = 0
+        self, state: State, prev: State | None, t_ns: int, applied: Clipped, prev_t_ns: int = 0, k: int = 0
     ) -> tuple[tick.Sensed, control.Commands, np.ndarray, np.ndarray, bool]:
         """Tick k's agents, commands, directed edges src -> dst and whether an edge of tick k-1 is gone."""
         p = self.p
         t = t_ns * 1e-9
         q = state.q
         sensed = self.obstacles.sense(state, applied.u, q)
+        if self.radio is not None:
+            nb, src, dst, removed = self.radio.step(k, t_ns, state)
+            cmd = control.commands(
+                theta=state.theta, v=state.v, w=state.w, q=q, owner=src, q_nb=np.stack([nb.x, nb.y], axis=1),
+                theta_nb=nb.theta, v_nb=nb.v, beta_owner=sensed.owner, beta=sensed.agents,
+                theta_r=p.theta_r + p.theta_r_rate * t, theta_r_rate=p.theta_r_rate, is_leader=self.is_leader, v_r=self.v_r, p=p,
+            )
+            if self.bounds is not None:
+                cmd = _clamped(cmd, sensed, self.bounds, state.x.size)
+            return sensed, cmd, src, dst, removed
         if self.bounds is not None and prev is not None:
             # RobustMemory.neighbours_at: the state of t_{k-1} propagated by (t_k - t_{k-1}) * 1e-9 s.
             x, y, theta = robust.propagate(prev.x, prev.y, prev.theta, prev.v, prev.w, (t_ns - prev_t_ns) * 1e-9)
@@ -270,6 +284,11 @@ class _Flock:
         if self.bounds is not None:
             cmd = _clamped(cmd, sensed, self.bounds, state.x.size)
         return sensed, cmd, src, dst, removed
+
+
+def _faulty(f) -> bool:
+    """Does a ``[faults]`` table change what any robot hears?"""
+    return faults.levels(f, "lockstep").active or bool(f.partitions)
 
 
 def _clamped(cmd: control.Commands, sensed: tick.Sensed, b: robust.CommandBounds, n: int) -> control.Commands:
@@ -325,7 +344,7 @@ def simulate(
         if stop is not None and stop():
             break
         t_ns = tick_time_ns(k, dt)
-        sensed, cmd, src, dst, removed = flock.decide(state, prev, t_ns, applied, tick_time_ns(k - 1, dt) if k else 0)
+        sensed, cmd, src, dst, removed = flock.decide(state, prev, t_ns, applied, tick_time_ns(k - 1, dt) if k else 0, k)
         tracker.update(
             k, t_ns, state, cmd.u, cmd.tau, src, dst,
             beta_theta_ddot=sensed.agents.theta_ddot,

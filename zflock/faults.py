@@ -1,17 +1,29 @@
 """Radio faults on the messages a robot receives: pure, seeded models of a lossy, late, reordering and
 duplicating link (the ``[faults]`` table of a scenario, ``config.Faults``).
 
-One ``Link`` per (receiver, sender): every fault kind of a link draws from its own random stream,
-seeded by (seed, receiver, sender, kind), so a run repeats draw for draw, a new link or a changed
-level of one kind leaves every other link's and kind's draws as they were. No I/O, no clock: the
-caller passes ``now`` in its own unit (lockstep: ticks, realtime: wall ns) and takes what is due.
+One ``Link`` per (receiver, sender). Every draw is keyed, not streamed: the draw of fault kind
+``kind`` for the message of tick ``t`` on link (receiver, sender) is a hash of (seed, kind,
+receiver, sender, t) (``unit``, a SplitMix64 finaliser), so a message's fate depends on nothing but
+its identity. A run repeats draw for draw however the processes were scheduled and whichever other
+states a robot's cell subscriptions happened to let in, a new link or another level of one kind
+leaves every other draw as it was, and ``world.sim`` computes the very same fates for all pairs at
+once (``units``, the numpy twin, bit for bit). No I/O, no clock: the caller passes ``now`` in its
+own unit (lockstep: ticks, realtime: wall ns) and takes what is due.
+
+A **radio partition** (``[[faults.partitions]]``) cuts every link between a group of robots and the
+rest for a window of simulated time: a state whose ``t_ns`` is in the window is lost on those
+links (both ways), before any other fault. It is a field partition: robots lose each other, not
+their bodies (the world's odometry and command links stay up); a cut of the whole network,
+world link included, is what the namespace tests make with nftables.
 
 Per message, in this order:
 
 - loss: independent with probability ``loss``, and burst loss (Gilbert–Elliott): a two-state
-  chain stepped once per message, lost with ``loss_bad`` in the bad state and ``loss_good`` in
-  the good one; it starts in its stationary distribution, so every message's loss probability
-  is ``stationary_loss`` from the first on;
+  chain stepped once per tick of the sender's states, lost with ``loss_bad`` in the bad state and
+  ``loss_good`` in the good one. The chain starts afresh from its stationary distribution every
+  ``BLOCK`` ticks (so a link seen first at tick t costs at most ``BLOCK`` steps, not t), so every
+  message's loss probability is ``stationary_loss``; a burst is cut at a block's edge, which
+  at ``BLOCK`` = 1024 ticks shortens the mean burst by a negligible share;
 - delay: ``delay`` plus a uniform integer jitter in ``[0, jitter]``, counted from the message's
   arrival, or from its sending where the caller knows it (never due before it arrived);
 - reordering: with probability ``reorder`` a message, once due, is held back until the next
@@ -24,12 +36,12 @@ from __future__ import annotations
 
 import bisect
 import heapq
-import random
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, Generic, NamedTuple, TypeVar
 
 import msgspec
+import numpy as np
 from msgspec import Meta, Struct
 
 from zflock.errors import ScenarioError
@@ -41,6 +53,18 @@ S = TypeVar("S")
 Probability = Annotated[float, Meta(ge=0, le=1)]
 Ticks = Annotated[int, Meta(ge=0, le=10_000)]  # a lockstep delay
 Millis = Annotated[float, Meta(ge=0, le=60_000)]  # a realtime delay [wall ms]
+
+
+class Partition(Struct, forbid_unknown_fields=True, frozen=True, kw_only=True):
+    """One ``[[faults.partitions]]`` entry: ``robots`` lose every other robot (and they them) over
+    [start_s, start_s + duration_s) of simulated time, by the states' ``t_ns``."""
+
+    robots: Annotated[list[Annotated[int, Meta(ge=0, le=1_000_000)]], Meta(min_length=1)]
+    start_s: Annotated[float, Meta(ge=0, le=1e9)]
+    duration_s: Annotated[float, Meta(gt=0, le=1e9)]
+
+    def window_ns(self) -> tuple[int, int]:
+        return round(self.start_s * 1e9), round((self.start_s + self.duration_s) * 1e9)
 
 
 class Faults(Struct, forbid_unknown_fields=True, frozen=True, kw_only=True):
@@ -67,6 +91,7 @@ class Faults(Struct, forbid_unknown_fields=True, frozen=True, kw_only=True):
     duplicate: Probability = 0.0  # delivered twice
     receivers: list[Annotated[int, Meta(ge=0, le=1_000_000)]] = []
     senders: list[Annotated[int, Meta(ge=0, le=1_000_000)]] = []
+    partitions: list[Partition] = []  # radio partitions, whatever receivers / senders say
 
     def check(self, mode: str, robots: int) -> None:
         """ValueError for a delay of the other timing mode or a robot id the scenario lacks."""
@@ -78,6 +103,12 @@ class Faults(Struct, forbid_unknown_fields=True, frozen=True, kw_only=True):
             bad = [i for i in getattr(self, name) if i >= robots]
             if bad:
                 raise ValueError(f"faults.{name}: {bad} are not robot ids (0..{robots - 1})")
+        for k, part in enumerate(self.partitions):
+            bad = [i for i in part.robots if i >= robots]
+            if bad:
+                raise ValueError(f"faults.partitions[{k}].robots: {bad} are not robot ids (0..{robots - 1})")
+            if len(set(part.robots)) >= robots:
+                raise ValueError(f"faults.partitions[{k}].robots: every robot is in the group; nobody is cut off")
 
 
 def with_faults(scn: S, settings: list[str]) -> S:
@@ -174,6 +205,48 @@ def mean_delay(lv: Levels) -> float:
     return lv.delay + lv.jitter / 2
 
 
+KINDS = ("loss", "burst_init", "burst_loss", "burst_step", "delay", "reorder", "duplicate")
+BLOCK = 1024  # the burst chain starts afresh (stationary) at every multiple of this many ticks
+
+_M64 = (1 << 64) - 1
+_GOLDEN = 0x9E3779B97F4A7C15
+
+
+def _mix(z: int) -> int:
+    """SplitMix64's finaliser: a bijection of 64-bit integers that scatters every input bit."""
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _M64
+    return z ^ (z >> 31)
+
+
+def prefix(seed: int, kind: str, receiver: int, sender: int) -> int:
+    """The key of one link's draws of one kind; ``unit(prefix, tick)`` is the draw for a tick."""
+    z = _mix((int(seed) & _M64) ^ _GOLDEN)
+    for v in (KINDS.index(kind), int(receiver), int(sender)):
+        z = _mix((z + v * _GOLDEN + 1) & _M64)
+    return z
+
+
+def unit(key: int, tick: int) -> float:
+    """Uniform on [0, 1) with 53 random bits, for message ``tick`` of the link and kind ``key``."""
+    return (_mix((key + tick * _GOLDEN) & _M64) >> 11) * 2.0**-53
+
+
+def units(keys: np.ndarray, tick: int) -> np.ndarray:
+    """``unit`` for an array of keys (uint64) at one tick, bit for bit (numpy's uint64 wraps as & _M64 does)."""
+    with np.errstate(over="ignore"):
+        z = keys + np.uint64((tick * _GOLDEN) & _M64)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z = z ^ (z >> np.uint64(31))
+    return (z >> np.uint64(11)).astype(np.float64) * 2.0**-53
+
+
+def jitter_of(u: float | np.ndarray, jitter: int) -> int | np.ndarray:
+    """A uniform integer in [0, jitter] from a unit draw (``u * (jitter + 1)``, rounded down)."""
+    return np.floor(np.asarray(u) * (jitter + 1)).astype(np.int64) if isinstance(u, np.ndarray) else int(u * (jitter + 1))
+
+
 class Fate(NamedTuple):
     """What the radio decided for one offered message (for counters)."""
 
@@ -181,9 +254,7 @@ class Fate(NamedTuple):
     delay: int = 0
     held: bool = False
     copies: int = 1
-
-
-KINDS = ("loss", "burst", "delay", "reorder", "duplicate")
+    cut: bool = False  # lost to a radio partition
 
 
 class Link(Generic[M]):
@@ -191,32 +262,45 @@ class Link(Generic[M]):
 
     def __init__(self, lv: Levels, seed: int, receiver: int, sender: int) -> None:
         self.lv = lv
-        self.rng = {k: random.Random(f"zflock-faults:{seed}:{receiver}:{sender}:{k}") for k in KINDS}
-        self.bad = lv.burst and self.rng["burst"].random() < lv.bad_share
+        self.key = {k: prefix(seed, k, receiver, sender) for k in KINDS}
+        self.chain: tuple[int, bool] | None = None  # (tick, bad at that tick) of the burst chain
         self.pending: list[tuple[int, int, M, bool, int]] = []  # heap of (due, seq, msg, held, copies)
         self.held: list[tuple[int, int, M, bool, int]] = []  # due, reordered: waiting to be overtaken
         self.seq = 0
 
-    def _lost(self) -> bool:
-        lv, rng = self.lv, self.rng
-        lost = bool(lv.loss) and rng["loss"].random() < lv.loss
+    def bad_at(self, tick: int) -> bool:
+        """The burst chain's state at message ``tick``: from the start of its block (a stationary
+        draw keyed by that tick), stepped once per tick (``burst_step`` keyed by the tick left)."""
+        lv, key = self.lv, self.key
+        start = tick - tick % BLOCK
+        if self.chain is None or not start <= self.chain[0] <= tick:
+            self.chain = (start, unit(key["burst_init"], start) < lv.bad_share)
+        t, bad = self.chain
+        step = key["burst_step"]
+        while t < tick:
+            r = unit(step, t)
+            bad = r >= lv.p_bad_good if bad else r < lv.p_good_bad
+            t += 1
+        self.chain = (t, bad)
+        return bad
+
+    def lost(self, tick: int) -> bool:
+        lv = self.lv
+        lost = bool(lv.loss) and unit(self.key["loss"], tick) < lv.loss
         if lv.burst:
-            r = rng["burst"]
-            p = lv.loss_bad if self.bad else lv.loss_good
-            lost_here = bool(p) and r.random() < p
-            self.bad = r.random() >= lv.p_bad_good if self.bad else r.random() < lv.p_good_bad
-            lost = lost or lost_here
+            p = lv.loss_bad if self.bad_at(tick) else lv.loss_good
+            lost = (bool(p) and unit(self.key["burst_loss"], tick) < p) or lost
         return lost
 
-    def offer(self, msg: M, now: int, since: int | None = None) -> Fate:
-        """``msg`` arrives at ``now``: lost, or queued for delivery ``delay`` after ``now``, or after
-        ``since`` (its sending) if given, but never before ``now``."""
-        if self._lost():
+    def offer(self, msg: M, now: int, tick: int, since: int | None = None) -> Fate:
+        """``msg``, the sender's message of ``tick``, arrives at ``now``: lost, or queued for delivery
+        ``delay`` after ``now``, or after ``since`` (its sending) if given, but never before ``now``."""
+        if self.lost(tick):
             return Fate(lost=True)
-        lv, rng = self.lv, self.rng
-        d = lv.delay + (rng["delay"].randint(0, lv.jitter) if lv.jitter else 0)
-        held = bool(lv.reorder) and rng["reorder"].random() < lv.reorder
-        copies = 2 if lv.duplicate and rng["duplicate"].random() < lv.duplicate else 1
+        lv, key = self.lv, self.key
+        d = lv.delay + (jitter_of(unit(key["delay"], tick), lv.jitter) if lv.jitter else 0)
+        held = bool(lv.reorder) and unit(key["reorder"], tick) < lv.reorder
+        copies = 2 if lv.duplicate and unit(key["duplicate"], tick) < lv.duplicate else 1
         self.seq += 1
         due = now + d if since is None else max(now, min(since, now) + d)  # a sending time ahead of ours counts as now
         heapq.heappush(self.pending, (due, self.seq, msg, held, copies))
@@ -256,13 +340,18 @@ class Radio(Generic[M]):
     """What one receiving robot's radio does: a ``Link`` per sender, made on its first message.
 
     ``applies(sender)`` says which links the faults are on; the others deliver as they arrive.
+    ``cuts``: the radio partitions, as (group, start_ns, end_ns), that lose this receiver's states.
     """
 
-    def __init__(self, lv: Levels, seed: int, receiver: int, applies: Callable[[int], bool] | None = None) -> None:
+    def __init__(
+        self, lv: Levels, seed: int, receiver: int, applies: Callable[[int], bool] | None = None,
+        cuts: tuple[tuple[frozenset[int], int, int], ...] = (),
+    ) -> None:
         self.lv = lv
         self.seed = seed
         self.receiver = receiver
         self.applies = applies or (lambda _s: True)
+        self.cuts = cuts
         self.links: dict[int, Link[M]] = {}
         self.order: list[int] = []  # senders, ascending: deliveries come out in one order whatever arrived first
 
@@ -274,8 +363,15 @@ class Radio(Generic[M]):
             bisect.insort(self.order, sender)
         return ln
 
-    def offer(self, sender: int, msg: M, now: int, since: int | None = None) -> Fate:
-        return self.link(sender).offer(msg, now, since)
+    def cut(self, sender: int, t_ns: int) -> bool:
+        """Is the link from ``sender`` cut by a partition at ``t_ns``?"""
+        me = self.receiver
+        return any(lo <= t_ns < hi and ((me in g) != (sender in g)) for g, lo, hi in self.cuts)
+
+    def offer(self, sender: int, msg: M, now: int, tick: int, since: int | None = None, t_ns: int | None = None) -> Fate:
+        if t_ns is not None and self.cuts and self.cut(sender, t_ns):
+            return Fate(lost=True, cut=True)
+        return self.link(sender).offer(msg, now, tick, since)
 
     def due(self, now: int) -> list[tuple[M, int]]:
         out: list[tuple[M, int]] = []
@@ -284,3 +380,8 @@ class Radio(Generic[M]):
             if ln.busy:
                 out += ln.due(now)
         return out
+
+
+def cuts_of(f: Faults) -> tuple[tuple[frozenset[int], int, int], ...]:
+    """The partitions of ``f`` as ``Radio`` takes them (every one: a group cuts receivers in it and out of it)."""
+    return tuple((frozenset(p.robots), *p.window_ns()) for p in f.partitions)
