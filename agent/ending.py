@@ -95,3 +95,35 @@ class Ending:
         """Ends the run once the world has been lost for run_timeout."""
         if self.lost_at is not None and now - self.lost_at >= self.run_timeout:
             self.finished = self.finished or GONE
+
+
+RESEND_EVERY_S = 0.2  # at most one repeat of a command this often: a replayed odometry cannot make us flood
+
+
+class LastCommand:
+    """The robot's last lockstep command, sent again when its world comes back at that tick.
+
+    A world restarted from its checkpoint (``world.checkpoint``) publishes the tick it last
+    published again; a robot that had already commanded it is waiting for the next one. It
+    repeats the very same command bytes if the odometry is the one it decided on (same tick and
+    kinematics), so the run goes on as if the world had never gone; any other odometry of a
+    tick gone by stays a stale drop. No I/O: the node puts what ``again`` returns.
+    """
+
+    def __init__(self) -> None:
+        self.key: tuple | None = None
+        self.payload = b""
+        self.sent_at = -float("inf")
+
+    @staticmethod
+    def _key(odom: protocol.Odometry) -> tuple:
+        return (odom.tick, odom.t_ns, odom.x, odom.y, odom.theta, odom.v, odom.w)
+
+    def keep(self, odom: protocol.Odometry, payload: bytes) -> None:
+        self.key, self.payload = self._key(odom), payload
+
+    def again(self, odom: protocol.Odometry, now: float) -> bytes | None:
+        if self.key is None or self._key(odom) != self.key or now - self.sent_at < RESEND_EVERY_S:
+            return None
+        self.sent_at = now
+        return self.payload

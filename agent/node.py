@@ -17,13 +17,12 @@ after the next release is a deadline miss. Tick 0's command uses the tick-0 stat
 G(0) neighbours (rule 1 on X_0, which it knows), waited for (bounded) likewise.
 
 A lost world (its token confirmed gone, or no odometry for ``silent_s``) is waited out for
-``runtime.run_timeout`` wall seconds (``agent.ending``): realtime keeps its loop and commands
-``brain.braking`` (also whenever its odometry is older than the stale window); lockstep just
-waits. Rejoining, lockstep takes an odometry more than ODOM_AHEAD ticks ahead (the world went on
-without it, across a partition) only after REJOIN_GAP_S without any and while the world's token
-is there, and forgets its graph (``Brain.reset``) and expectations; odometry from the past is
-never taken. Health counts ``world_wait`` (waits begun), ``rejoins``, ``brake_steps``. Untrusted
-input is screened in ``agent.receive``, news of the end in ``agent.ending``: counted drops.
+``runtime.run_timeout`` wall s (``agent.ending``): realtime keeps its loop and commands
+``brain.braking`` (also while its odometry is older than the stale window); lockstep waits, and
+sends its last command again if the world comes back at that tick (``LastCommand``). Lockstep
+takes an odometry over ODOM_AHEAD ticks ahead (the world went on without it) only after
+REJOIN_GAP_S without any and with the world's token there, and then forgets its graph; never one
+from the past. Health counts ``world_wait``, ``rejoins``, ``brake_steps``, ``cmd_resent``.
 """
 
 from __future__ import annotations
@@ -37,7 +36,7 @@ import zenoh
 
 from zflock import keys, protocol
 from zflock.agent.brain import Brain, braking
-from zflock.agent.ending import Ending
+from zflock.agent.ending import Ending, LastCommand
 from zflock.agent.receive import Receiver
 from zflock.config import Scenario, load_scenario
 from zflock.errors import ProtocolError, ScenarioError
@@ -59,10 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", nargs="?", help="built-in name or TOML path (default: ask the run's world for it)")
     p.add_argument("--id", type=int, required=True, help="robot id, 0 .. N-1")
     p.add_argument("--run", required=True, type=run_id, help="run id")
-    p.add_argument(
-        "--drop-states", type=probability, default=0.0, metavar="P",
-        help="fault injection: drop each received state message with probability P (seeded; default 0)",
-    )
+    p.add_argument("--drop-states", type=probability, default=0.0, metavar="P", help="fault injection: drop each received state with probability P (seeded)")
     spec.add_start_timeout(p)
     add_zenoh_arguments(p, connect=[DEFAULT_ROUTER])
 
@@ -82,6 +78,7 @@ class Robot:
         self.brain = Brain(rid, scn)
         self.recv = Receiver(session, scn, rid, run, self.drops, drop_states)  # subscriptions, intake, inbox
         self.ending = Ending(scn, self.drops)  # which news of the run's end to believe
+        self.last_cmd = LastCommand()
         rt = scn.runtime
         self.R = scn.params.R
         self.margin = rt.subscribe_margin
@@ -208,15 +205,14 @@ class Robot:
         if d.clamped:  # the robust controller cut a command to the theorem's bounds (agent/robust.py)
             self.counters["clamped"] = self.counters.get("clamped", 0) + 1
         run, rid, k, t_ns = self.run, self.id, odom.tick, odom.t_ns
-        self.cmd_pub.put(
-            protocol.encode(
-                protocol.Command(
-                    run=run, tick=k, t_ns=t_ns, id=rid, u=d.u, tau=d.tau, neighbours=d.neighbours,
-                    neighbour_ticks=d.neighbour_ticks, obstacles=d.obstacles, theta_ref=d.theta_ref,
-                    compute_ns=compute, sent_ns=time.time_ns(), seq=seq,
-                )
+        payload = protocol.encode(
+            protocol.Command(
+                run=run, tick=k, t_ns=t_ns, id=rid, u=d.u, tau=d.tau, neighbours=d.neighbours, neighbour_ticks=d.neighbour_ticks,
+                obstacles=d.obstacles, theta_ref=d.theta_ref, compute_ns=compute, sent_ns=time.time_ns(), seq=seq,
             )
         )
+        self.cmd_pub.put(payload)
+        self.last_cmd.keep(odom, payload)
         senders, ticks, ages = self.recv.rx.flush()
         self.rx_pub.put(
             protocol.encode(protocol.RxLog(run=run, tick=k, t_ns=t_ns, id=rid, senders=senders, sender_ticks=ticks, age_ns=ages))
@@ -307,6 +303,10 @@ class Robot:
                 self.counters["rejoins"] += 1
                 self.heard_world(now, odom.tick)
                 return True
+        if odom.tick == self.tick and (again := self.last_cmd.again(odom, now)) is not None:
+            self.cmd_pub.put(again)  # a restarted world at the tick we commanded: the same command
+            self.counters["cmd_resent"] = self.counters.get("cmd_resent", 0) + 1
+            return False
         self.drops.count("odom_stale" if odom.tick <= self.tick else "odom_off_window", f"tick {odom.tick} after {self.tick}")
         return False
 

@@ -16,8 +16,9 @@ import math
 
 import msgspec
 import numpy as np
+import pytest
 from helpers import write_scenario
-from test_runtime import check_equals_sim, trajectory, zflock_run
+from test_runtime import check_equals_sim, goals_failed, trajectory, zflock_run
 
 from zflock.config import load_scenario, with_faults, with_overrides
 from zflock.world.sim import simulate
@@ -123,3 +124,24 @@ def test_realtime_delay_in_wall_ms_on_one_robots_links(tmp_path):
     # Jitter U[0, 50] ms: sd 50 / sqrt(12). A state whose transport alone took longer than its delay
     # arrives later than drawn; 1 ms covers that tail on a loaded machine.
     _near("realtime delay (ms, age at delivery)", f["delay_measured"], f["injected"]["delay_mean"], 4 * 50 / math.sqrt(12 * n) + 1.0, n)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_a_60_s_radio_partition_of_5_of_15_robots_heals_and_the_flock_meets_its_goals(tmp_path):
+    """Issue 13's must-show, in real processes: paper-free, robots 10-14 lose the other ten (both
+    ways) from t = 15 s (the flock formed) for 60 s. All 15 are back in one graph within a tick of
+    the heal, no pair comes closer than r0, heading and speed converge, the commands stay within
+    their bounds; the run equals ``zflock sim``'s model of the same radio within 1e-9.
+    Kills: a partition that never heals (split to the end), one cutting the world's link (braked
+    robots, the flock apart), a rejoin that needs more than the hysteresis rule (late)."""
+    part = "partitions=[{robots=[10, 11, 12, 13, 14], start_s=15.0, duration_s=60.0}]"
+    scn = with_faults(with_overrides(load_scenario("paper-free"), duration=80.0), [part])
+    path = write_scenario(tmp_path / "cut.toml", scn)
+    g, run = zflock_run(path, tmp_path / "out", timeout_s=1800)
+    check_equals_sim(scn, [run], "paper-free, robots 10-14 cut off over [15, 75) s")
+    assert g["split_ticks"] > 0 and g["last_split_s"] <= 75.0 + 0.011, f"split {g['split_ticks']} ticks, the last at {g['last_split_s']} s (healed at 75 s)"
+    bad = [m for m in goals_failed(g) if m != "graph not connected"]
+    assert not bad, f"after a 60 s partition: {bad}"
+    cut = {n: c.get("injected_partition", 0) for n, c in g["health"].items() if n.startswith("robot")}
+    assert all(cut[f"robot{i}"] > 0 for i in range(15)), f"states cut per robot: {cut}"

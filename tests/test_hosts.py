@@ -12,7 +12,6 @@ paper study must meet its goals (slow). Needs root and iproute2, else skips sayi
 from __future__ import annotations
 
 import os
-import secrets
 import shutil
 import subprocess
 import time
@@ -24,48 +23,7 @@ from test_runtime import check_equals_sim, goals_failed
 
 from zflock.config import load_scenario
 from zflock.recording import open_recording
-
-SUBNET = "10.77.0"  # only inside the namespaces made here
-PORT = 7447
-
-
-def _ip(*argv: str) -> None:
-    subprocess.run(["ip", *argv], check=True, capture_output=True, timeout=30)
-
-
-class Hosts:
-    """Namespaces on one bridge: ``add(name)`` gives a host its own namespace and address."""
-
-    def __init__(self) -> None:
-        self.tag = secrets.token_hex(2)
-        self.hub = f"zfhub{self.tag}"
-        self.ns: dict[str, str] = {}
-        self.addr: dict[str, str] = {}
-        _ip("netns", "add", self.hub)
-        _ip("-n", self.hub, "link", "add", "br0", "type", "bridge")
-        _ip("-n", self.hub, "link", "set", "br0", "up")
-
-    def add(self, name: str) -> str:
-        n = len(self.ns)
-        ns = f"zf{self.tag}h{n}"
-        _ip("netns", "add", ns)
-        self.ns[name] = ns
-        outer, inner = f"zb{self.tag}{n}", f"ze{self.tag}{n}"
-        _ip("link", "add", outer, "netns", self.hub, "type", "veth", "peer", "name", inner, "netns", ns)
-        _ip("-n", self.hub, "link", "set", outer, "master", "br0")
-        _ip("-n", self.hub, "link", "set", outer, "up")
-        self.addr[name] = f"{SUBNET}.{n + 1}"
-        _ip("-n", ns, "addr", "add", f"{self.addr[name]}/24", "dev", inner)
-        _ip("-n", ns, "link", "set", inner, "up")
-        _ip("-n", ns, "link", "set", "lo", "up")
-        return self.addr[name]
-
-    def endpoint(self, name: str) -> str:
-        return f"tcp/{self.addr[name]}:{PORT}"
-
-    def remove(self) -> None:
-        for ns in [*self.ns.values(), self.hub]:
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=30)
+from zflock.tools.netns import Hosts
 
 
 @pytest.fixture

@@ -1,7 +1,7 @@
 """A network partition longer than the Zenoh lease, healed: the cut-off robots wait and rejoin.
 
 Router, world, recorder and robots 0..3 on host A; robots 4 and 5 on host B (network namespaces
-on one bridge, ``test_hosts.Hosts``). nftables on B drops every packet of its link for longer
+on one bridge, ``zflock.tools.netns.Hosts``). nftables on B drops every packet of its link for longer
 than the 10 s lease (PLATFORM.md: the world's token is undeclared at B's robots once it runs
 out, and B's robots' tokens at the world), then the rule goes. Lockstep: the world goes on
 without 4 and 5; they wait for their world (``agent.ending``, run_timeout), see odometry again
@@ -27,23 +27,6 @@ from zflock.recording import open_recording
 
 CUT = (4, 5)  # robots on host B
 LEASE_S = 10.0  # Zenoh's default lease (PLATFORM.md)
-
-
-def _nft(ns: str, *argv: str) -> None:
-    subprocess.run(["ip", "netns", "exec", ns, "nft", *argv], check=True, capture_output=True, timeout=30)
-
-
-def cut(ns: str, dev: str) -> None:
-    """Every packet in or out of ``dev`` in namespace ``ns`` dropped: the host is off the network."""
-    _nft(ns, "add", "table", "inet", "cut")
-    _nft(ns, "add chain inet cut in { type filter hook input priority 0 ; }")
-    _nft(ns, "add chain inet cut out { type filter hook output priority 0 ; }")
-    _nft(ns, f'add rule inet cut in iifname "{dev}" counter drop')
-    _nft(ns, f'add rule inet cut out oifname "{dev}" counter drop')
-
-
-def heal(ns: str) -> None:
-    _nft(ns, "delete", "table", "inet", "cut")
 
 
 # A watcher on host A: the world's status tick, written to a file (the test runs outside the namespaces).
@@ -93,7 +76,6 @@ def test_robots_cut_off_longer_than_the_lease_rejoin_and_the_run_ends_done(hosts
     path = write_scenario(tmp_path / "free.toml", scn, duration=30.0, robot_timeout=30.0)
     hosts.add("a")
     hosts.add("b")
-    ns_b, dev_b = hosts.ns["b"], f"ze{hosts.tag}1"  # Hosts.add names host n's inner veth ze<tag><n>
     ep, mcap, nodes = hosts.endpoint("a"), tmp_path / "run.mcap", Nodes(hosts, tmp_path)
     logs = tmp_path
     try:
@@ -105,7 +87,7 @@ def test_robots_cut_off_longer_than_the_lease_rejoin_and_the_run_ends_done(hosts
         status = tmp_path / "status.txt"
         nodes.procs.append(subprocess.Popen(["ip", "netns", "exec", hosts.ns["a"], sys.executable, "-c", WATCH, ep, "cut", str(status)]))
         until(lambda: "start:" in _log(logs, "world"), 90, "the world's start")
-        cut(ns_b, dev_b)
+        hosts.cut("b")
         try:
             # The world must have given up on 4 and 5 (the lease) and gone on without them (with
             # BLOCK the router holds everyone up until the lease has closed the cut links).
@@ -116,7 +98,7 @@ def test_robots_cut_off_longer_than_the_lease_rejoin_and_the_run_ends_done(hosts
             gone = {i: p.poll() for i, p in robots.items() if p.poll() is not None}
             assert not gone, f"robots exited while their world was cut off: {gone}; {[_log(logs, f'robot{i}')[-500:] for i in gone]}"
         finally:
-            heal(ns_b)
+            hosts.heal("b")
         assert world.wait(timeout=150) == 0, _log(logs, "world")[-2000:]
         assert rec.wait(timeout=60) == 0, _log(logs, "recorder")[-2000:]
         codes = {i: p.wait(timeout=30) for i, p in robots.items()}

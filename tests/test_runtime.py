@@ -51,8 +51,10 @@ from zflock.layouts import initial_neighbours_of, initial_state
 from zflock.nodes import spec
 from zflock.nodes.runner import Drops, Node, StopSignals
 from zflock.recording import open_recording
+from zflock.recording.parts import RunRecording
 from zflock.tools.analyze import analyze
 from zflock.tools.launcher import ROBOT_NICE
+from zflock.tools.supervise import MAX_RESTARTS
 from zflock.world.sim import simulate
 
 # --------------------------------------------------------------------------- run helpers (test_faults uses them too)
@@ -80,8 +82,9 @@ def _logs_tail(folders: list[Path]) -> str:
 
 def trajectory(mcap: Path) -> np.ndarray:
     """(K, N, 5) x, y, theta, v, w per odometry tick (NaN where missing; the last odometry of a tick wins)."""
-    rec = open_recording(mcap)
-    assert not rec.truncated, rec.note
+    rec = open_recording(mcap)  # a run folder: all its parts, the last of them finished
+    last = rec.parts[-1] if isinstance(rec, RunRecording) else rec
+    assert not last.truncated, last.note
     scn_ticks, n = None, rec.info.robots
     odoms = [m for _t, m in rec.decoded([keys.channel(keys.odom(rec.info.run, 0))])]
     scn_ticks = max(m.tick for m in odoms) + 1
@@ -132,7 +135,7 @@ def name_of(pid: int) -> str:
 
 def check_equals_sim(scn: Scenario, runs: list[Path], label: str) -> None:
     ref = simulate(scn, keep_trajectory=True).trajectory
-    trajs = [trajectory(f / "run.mcap") for f in runs]
+    trajs = [trajectory(f if (f / "run.part2.mcap").exists() else f / "run.mcap") for f in runs]
     for f, t in zip(runs, trajs):
         assert t.shape == ref.shape, f"{label} {f.name}: odometry for {t.shape} (ticks, robots), sim {ref.shape}"
         assert not np.isnan(t).any(), f"{label} {f.name}: odometry missing at ticks {np.unique(np.argwhere(np.isnan(t))[:, 0])[:10]}"
@@ -535,21 +538,27 @@ def _running_world(launcher: subprocess.Popen, past_tick: int) -> tuple[str, str
     return run_id, endpoint
 
 
-def test_zflock_run_exits_1_when_a_node_it_needs_dies(tmp_path):
-    """The recorder SIGKILLed mid-run: ``zflock run`` stops the run, says which node died, keeps
-    the (truncated) recording and exits 1, leaving no process behind. Mutants killed: exit 0 on a
-    failure, the failure not reported, a run that waits on for the dead recorder."""
+def test_zflock_run_exits_1_when_a_node_it_needs_dies_for_good(tmp_path):
+    """The recorder SIGKILLed mid-run is started again (into the run's next part) up to
+    ``supervise.MAX_RESTARTS`` times; killed once more, ``zflock run`` stops the run, says which
+    node died, keeps the recordings and exits 1, leaving no process behind. Mutants killed: exit 0
+    on a failure, the failure not reported, no restart (the run ends at the first death), restarts
+    without end, a run that waits on for the dead recorder."""
     launcher, err = _launch(tmp_path, "paper-free", "--robots", "3", "--duration", "1000")
+    killed: list[int] = []
     try:
         run_id, _ = _running_world(launcher, 50)
-        recorder = next(p for p in children_of(launcher.pid) if name_of(p) == "record")
-        os.kill(recorder, signal.SIGKILL)
+        for _ in range(MAX_RESTARTS + 1):
+            recorder = until(lambda: next((p for p in children_of(launcher.pid) if name_of(p) == "record" and p not in killed), None),
+                             60, f"recorder number {len(killed) + 1}")
+            os.kill(recorder, signal.SIGKILL)
+            killed.append(recorder)
         rc = launcher.wait(timeout=90)
     finally:
         stop_all(launcher)
     text = err.read_text()
-    assert rc == 1, f"zflock run after its recorder died: rc {rc}\n{text[-2000:]}"
-    assert "zflock run: error: recorder exited with -9 before the world finished" in text, text[-2000:]
+    assert rc == 1, f"zflock run after its recorder died {len(killed)} times: rc {rc}\n{text[-2000:]}"
+    assert text.count("recorder exited with -9") == MAX_RESTARTS + 1 and f"for the {MAX_RESTARTS + 1}th time" in text, text[-2000:]
     left = processes_mentioning(run_id)
     assert not left, f"processes left: {[(p, cmdline(p)) for p in left]}"
     assert open_recording(next((tmp_path / "out").iterdir()) / "run.mcap").truncated, "the recorder was killed: its file has no summary"

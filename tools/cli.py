@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("zflock.tools.replay_cmd", "play a recording to Foxglove over WebSocket (live view)"),
     "compose": ("zflock.tools.compose_cmd", "write the Docker Compose demo (docker/compose.yaml; --secure: docker/compose.secure.yaml) for a scenario"),
     "secure": ("zflock.tools.secure_cmd", "make a secured deployment: CA, certificates, credentials, router access control"),
+    "faults": ("zflock.tools.faults_cmd", "the fault campaign: fault and level -> every goal, plain and robust, on the paper's studies"),
     "attack": ("zflock.tools.attack_cmd", "replay the known attacks on real runs; print attack -> refused/detected/believed"),
     "world": ("zflock.world.node", "the world process: true state, clock, physics, obstacle agents"),
     "agent": ("zflock.agent.node", "one robot process"),

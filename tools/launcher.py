@@ -2,8 +2,9 @@
 
 Every node is its own OS process (``python -m zflock.tools.cli <node> ...``) in its own process
 group, with its log in ``<run folder>/logs/``; the run folder (fresh, under ``--out``, default
-``runs/``) also holds the effective ``scenario.toml`` and ``run.mcap``. The world reads that
-file; robots and recorder get the scenario from the world over Zenoh (``zflock.nodes.spec``). Progress is shown in
+``runs/``) also holds the effective ``scenario.toml``, ``run.mcap`` and the world's checkpoint;
+a world, recorder or router that dies is started again (``tools.supervise``). The world reads the
+scenario file; robots and recorder get the scenario from the world over Zenoh (``zflock.nodes.spec``). Progress is shown in
 simulated seconds from the world's status. At the end — or on Ctrl-C/SIGTERM — the world is
 stopped first (it tells the robots and the recorder), then every process group gets SIGTERM and,
 after a bound, SIGKILL; children also die with the launcher (PR_SET_PDEATHSIG). Then the goals
@@ -27,20 +28,21 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgspec
 import zenoh
-from tqdm import tqdm
 
 from zflock import keys, protocol
 from zflock.config import Scenario, load_scenario, to_toml, with_faults
-from zflock.errors import LaunchError, ProtocolError, ScenarioError
+from zflock.errors import LaunchError, ScenarioError
 from zflock.layouts import initial_state
 from zflock.nodes.runner import Stopped, StopSignals, probability
+from zflock.recording.parts import part_file
 from zflock.tools.cli import emit
 from zflock.tools.fits import BASE_RSS_MB, ROBOT_RSS_MB, check_memory, mem_available_mb  # noqa: F401 - re-exported
+from zflock.tools.supervise import Supervisor
 from zflock.world.goals import check_precondition, start_refusal
 from zflock.zenoh_cli import add_zenoh_arguments, open_session, zenoh_config
 
@@ -123,6 +125,8 @@ class Child:
     name: str
     proc: subprocess.Popen
     log: Path
+    argv: list[str] = field(default_factory=list)
+    robot: bool = False
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -143,9 +147,9 @@ class Launch:
         self.logs.mkdir(parents=True)
         self.children: list[Child] = []
 
-    def start(self, name: str, argv: list[str], *, robot: bool = False) -> Child:
+    def start(self, name: str, argv: list[str], *, robot: bool = False, log: Path | None = None) -> Child:
         """Start ``zflock ARGV`` as its own process group, output to logs/NAME.log; ``robot`` sets ROBOT_NICE."""
-        log = self.logs / f"{name}.log"
+        log = log or self.logs / f"{name}.log"
         with open(log, "wb") as f:
             proc = subprocess.Popen(
                 [sys.executable, "-m", "zflock.tools.cli", *argv],
@@ -153,9 +157,19 @@ class Launch:
                 start_new_session=True,  # own process group: the terminal's Ctrl-C reaches only us
                 preexec_fn=_robot_preexec if robot else _die_with_parent,  # noqa: PLW1509 - see _die_with_parent
             )
-        child = Child(name, proc, log)
+        child = Child(name, proc, log, argv, robot)
         self.children.append(child)
         return child
+
+    def restart(self, old: Child, extra: list[str]) -> Child:
+        """``old`` (exited) started again with its argv and ``extra``, in its place; log NAME.2.log, .3 ..."""
+        n = 2
+        while (self.logs / f"{old.name}.{n}.log").exists():
+            n += 1
+        new = self.start(old.name, [*old.argv, *extra], robot=old.robot, log=self.logs / f"{old.name}.{n}.log")
+        self.children.remove(new)
+        self.children[self.children.index(old)] = new
+        return new
 
     def wait(self, children: list[Child], timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -192,9 +206,9 @@ def wait_for_recorder(launch: Launch, recorder: Child, mcap: Path) -> bool:
     Behind on an oversubscribed machine it may write its backlog well after the run has ended;
     stopping it then would lose what it holds. Gives up FINISH_S after the last growth.
     """
-    def size() -> int:
+    def size() -> int:  # of every part: a restarted recorder writes the next one
         try:
-            return mcap.stat().st_size
+            return sum(f.stat().st_size for f in mcap.parent.glob(f"{mcap.stem}*{mcap.suffix}"))
         except OSError:
             return -1
 
@@ -242,48 +256,6 @@ def client_config(endpoint: str, secure: Path | None = None) -> zenoh.Config:
     p = argparse.ArgumentParser()
     add_zenoh_arguments(p, connect=[endpoint])
     return zenoh_config(p.parse_args([] if secure is None else ["--secure", str(secure)]), "launcher")
-
-
-def progress_loop(session: zenoh.Session, scn: Scenario, run: str, launch: Launch, world: Child, stop: StopSignals, show: bool) -> protocol.WorldStatus | None:
-    """Follow the world's status until it exits; a node that dies early ends the run."""
-    sub = session.declare_subscriber(keys.status(run), zenoh.handlers.FifoChannel(4096))
-    intake = protocol.Intake(run, scn.robots)
-    essential = [c for c in launch.children if c.name in ("router", "recorder")]
-    last: protocol.WorldStatus | None = None
-    bar = tqdm(total=scn.timing.duration, unit="sim s", disable=not show, file=sys.stderr, dynamic_ncols=True,
-               bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} sim s [{elapsed}<{remaining}, {rate_fmt}]{postfix}")
-    dead_robots: set[str] = set()
-
-    def drain() -> None:
-        nonlocal last
-        while (s := sub.try_recv()) is not None:
-            try:
-                msg = intake.take(str(s.key_expr), s.payload.to_bytes())
-            except ProtocolError:
-                continue  # not the world's (the status key carries nothing else)
-            last = msg
-            bar.n = min(msg.t_ns * 1e-9, scn.timing.duration)
-            bar.set_postfix_str(f"{msg.state}, {len(msg.alive)}/{scn.robots} robots alive", refresh=False)
-            bar.refresh()
-
-    try:
-        while world.alive():
-            if stop.requested:
-                raise Stopped(stop.signum)
-            drain()
-            for c in essential:
-                if not c.alive():
-                    raise LaunchError(f"{c.name} exited with {c.proc.returncode} before the world finished; see {c.log}:\n{launch.tail(c)}")
-            ending = last is not None and last.state in ("done", "aborted")
-            for c in launch.children:
-                if c.name.startswith("robot") and not ending and not c.alive() and c.name not in dead_robots:
-                    dead_robots.add(c.name)
-                    tqdm.write(f"zflock run: {c.name} exited with {c.proc.returncode}; see {c.log}", file=sys.stderr)
-            time.sleep(0.05)  # the launcher only watches: a relaxed poll costs the robots nothing
-        drain()  # the world's last words
-    finally:
-        bar.close()
-    return last
 
 
 @contextlib.contextmanager
@@ -350,13 +322,15 @@ def run(args: argparse.Namespace) -> int:
         recorder = launch.start("recorder", ["record", *common, "--out", str(mcap)])
         local = scn.robots if args.local_robots is None else args.local_robots
         robots = start_robots(launch, stop, local, ["agent", *common])
-        world = launch.start("world", ["world", str(scenario_path), *common])
+        ckpt = folder / "world.ckpt"  # a restarted world resumes from it (tools.supervise)
+        world = launch.start("world", ["world", str(scenario_path), *common, "--checkpoint", str(ckpt)])
         print(f"zflock run: {run_id}: {scn.name}, {scn.robots} robots, {scn.runtime.mode}, {scn.timing.duration:g} s -> {folder}", file=sys.stderr)
         if local < scn.robots:
             print(f"zflock run: waiting for robots {local}..{scn.robots - 1}: start each with\n"
                   f"  zflock agent --id I --run {run_id} -e {endpoint}", file=sys.stderr)
         with open_session(client_config(endpoint, args.secure)) as session, _live_view(args.live, session, scn, run_id):
-            status = progress_loop(session, scn, run_id, launch, world, stop, sys.stderr.isatty())
+            status = Supervisor(launch, scn, run_id, stop, ckpt.exists).watch(session, sys.stderr.isatty())
+        world, recorder = (next(c for c in launch.children if c.name == name) for name in ("world", "recorder"))
         if world.proc.returncode != 0:
             failure = f"the world exited with {world.proc.returncode}; see {world.log}:\n{launch.tail(world)}"
         if not wait_for_recorder(launch, recorder, mcap):
@@ -379,7 +353,7 @@ def run(args: argparse.Namespace) -> int:
         launch.stop([c for c in launch.children if c.name == "router"])  # last: the others talk through it
     if failure:
         print(f"zflock run: error: {failure}", file=sys.stderr)
-    return report(mcap, args.json, status, interrupted, failure, args.verbose)
+    return report(folder if part_file(mcap, 2).exists() else mcap, args.json, status, interrupted, failure, args.verbose)
 
 
 def report(mcap: Path, as_json: bool, status: protocol.WorldStatus | None, interrupted: bool, failure: str | None, verbose: bool = False) -> int:

@@ -36,6 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="override the scenario's seed")
     p.add_argument("--robots", type=int, help="override the number of robots (not for explicit layouts)")
     p.add_argument("--duration", type=float, metavar="SECONDS", help="override the simulated duration")
+    p.add_argument("--fault", action="append", default=[], metavar="KEY=VALUE",
+                   help="a [faults] setting (repeatable), e.g. loss=0.3: the radio modelled as the robots have it (= lockstep)")
     out = p.add_mutually_exclusive_group()
     out.add_argument("--out", type=Path, default=Path("runs"), metavar="DIR", help="a fresh run folder DIR/<run id>/ gets run.mcap (default runs/)")
     out.add_argument("--no-record", action="store_true", help="do not write a recording")
@@ -45,7 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    scn = config.load_scenario(args.scenario, seed=args.seed, robots=args.robots, duration=args.duration)
+    scn = config.with_faults(config.load_scenario(args.scenario, seed=args.seed, robots=args.robots, duration=args.duration), args.fault)
     refusal = start_refusal(check_precondition(scn, initial_state(scn)))
     if refusal and not args.force:
         raise ScenarioError(refusal)

@@ -72,6 +72,11 @@ class Goals(msgspec.Struct, kw_only=True):
     clips_u: int
     clips_tau: int
     duration_s: float
+    # Connectivity tick by tick (``connected`` is "at every tick"): ticks from tick 1 on at which the
+    # graph was split, and the time of the last one (None: never), so a flock that split (a
+    # partition) and came back together says when.
+    split_ticks: int = 0
+    last_split_s: float | None = None
 
 
 def check_precondition(scn: Scenario, state0: State) -> Precondition:
@@ -141,6 +146,9 @@ class GoalTracker:
         self.d_min = math.inf
         self.clearance = math.inf
         self.graph_ok = precondition.connected
+        self.split_now = False  # the graph of the last tick checked was not connected
+        self.split_ticks = 0
+        self.last_split_t: float | None = None
         self.prev_edges: np.ndarray | None = None  # undirected edge keys of the last tick
         self.graph_seen = False
         self.max_u = 0.0
@@ -182,8 +190,8 @@ class GoalTracker:
         self.last_t_s = t_s
         self._convergence(state, t_s, t_s + self.dt)
         self._distances(state, d_min)
-        if tick >= 1 and self.graph_ok:
-            self._connectivity(n, src, dst, edges_removed)
+        if tick >= 1:
+            self._connectivity(n, src, dst, edges_removed, t_s)
         if u.size:
             self.max_u = max(self.max_u, float(np.max(np.abs(u))))
             self.max_tau = max(self.max_tau, float(np.max(np.abs(tau))))
@@ -223,8 +231,9 @@ class GoalTracker:
             if c <= 0:
                 self.contacts += 1
 
-    def _connectivity(self, n: int, src: np.ndarray, dst: np.ndarray, edges_removed: bool | None) -> None:
-        """Connected from tick 1 on: checked in full only when an edge may have gone (adding cannot disconnect)."""
+    def _connectivity(self, n: int, src: np.ndarray, dst: np.ndarray, edges_removed: bool | None, t_s: float) -> None:
+        """Connected from tick 1 on: checked in full only when an edge may have gone (adding cannot
+        disconnect) or while the graph is split (adding may join it again)."""
         first = not self.graph_seen
         self.graph_seen = True
         if edges_removed is None:
@@ -234,8 +243,12 @@ class GoalTracker:
         else:
             removed = edges_removed
             self.prev_edges = None  # not kept while the caller vouches: a later unhinted tick checks fully
-        if removed or first:
-            self.graph_ok = graph_connected(n, src, dst)
+        if removed or first or self.split_now:
+            self.split_now = not graph_connected(n, src, dst)
+        if self.split_now:
+            self.graph_ok = False
+            self.split_ticks += 1
+            self.last_split_t = t_s
 
     def result(self) -> Goals:
         p = self.p
@@ -262,6 +275,8 @@ class GoalTracker:
             clips_u=self.clips_u,
             clips_tau=self.clips_tau,
             duration_s=_round_t(self.last_t_s + self.dt) if self.ticks else 0.0,
+            split_ticks=self.split_ticks,
+            last_split_s=_round_t(self.last_split_t),
         )
 
 
@@ -292,7 +307,7 @@ def goals_table(g: Goals, title: str = "goals") -> str:
         ("heading converged (s)", _fmt(g.t_heading_s), g.t_heading_s is not None),
         ("speed converged (s)", _fmt(g.t_speed_s), g.t_speed_s is not None),
         ("min distance", f"{g.d_min:.3f}", g.collisions == 0),
-        ("graph connected", str(g.connected), g.connected),
+        ("graph connected", str(g.connected) if g.connected else f"False: split at {g.split_ticks} ticks, the last at {_fmt(g.last_split_s)} s", g.connected),
         ("max |u| / bound", f"{g.max_abs_u:.3f} / {g.bound_u:.3f}", g.max_abs_u <= g.bound_u),
         ("max |tau| / bound", f"{g.max_abs_tau:.3f} / {g.bound_tau:.3f}", g.max_abs_tau <= g.bound_tau),
     ]

@@ -70,9 +70,9 @@ class Members:
     members: set[int] = field(default_factory=set)  # commanded since its token appeared
     timed_out: set[int] = field(default_factory=set)  # declared dead for silence; back when it commands
 
-    def waiting(self, k: int, tokens: set[int]) -> set[int]:
-        """Whose command of tick ``k`` the barrier waits for."""
-        return set(tokens) if k == 0 else tokens & self.members
+    def waiting(self, k: int, tokens: set[int], first: int = 0) -> set[int]:
+        """Whose command of tick ``k`` the barrier waits for: every token at the ``first`` tick (0, or a resumed world's)."""
+        return set(tokens) if k == first else tokens & self.members
 
     def alive(self, tokens: set[int], running: bool) -> list[int]:
         """The status's ``alive``: before the start every token; then tokens that are robots."""

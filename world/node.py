@@ -4,27 +4,28 @@ Per tick k it sends robot i its projection agents (``beta``, only when it senses
 and then its ``odom`` (true state X_k[i] and the commands applied over the last step), takes
 each live robot's ``cmd``, publishes the ``graph`` of the commands' neighbour lists, clips with
 ``physics.apply_limits`` and integrates ``physics.rk4_step`` (all of it ``world.tick``, which
-``zflock sim`` shares). ``status`` goes waiting -> running -> done (or aborted) and is
-re-published whenever the set of live robots changes. It parses the scenario once and serves it
-(``nodes.spec.serve``) from start-up to its end, with robot I's current true state on ``?id=I``.
-Every command sample goes through one ``protocol.Intake`` and ``nodes.plausibility`` (realtime:
-its ``CommandGate`` too); a refused one is counted as ``cmd_<reason>``, per sender as well.
+``zflock sim`` shares). ``status`` goes waiting -> running -> done (or aborted), re-published
+whenever the set of live robots changes. It parses the scenario once and serves it
+(``nodes.spec.serve``) to its end, with robot I's current true state on ``?id=I``. Every
+command goes through one ``protocol.Intake`` and ``nodes.plausibility`` (realtime: its
+``CommandGate`` too); a refused one is counted as ``cmd_<reason>``, per sender as well.
 
 A robot is a liveliness token (``keys.alive_robot``) that has commanded (``world.members``); one
 that dies (its token's DELETE arrives within milliseconds) or, in lockstep, sends no command
 within ``runtime.robot_timeout`` is dropped from the wait. A robot without a fresh command (none
-at this tick in lockstep; realtime: its latest older than ``runtime.brake_after``, at least
-the ``CommandGate``'s window) is braked (``tick.world_commands``): its body comes to rest, the
-graph message lists it in ``braked``, and its odometry keeps being published, so a restarted
-process picks up there.
+at this tick in lockstep; realtime: its latest older than ``runtime.brake_after``, at least the
+``CommandGate``'s window) is braked (``tick.world_commands``): its body comes to rest, the graph
+lists it in ``braked``, and its odometry goes on, so a restarted process picks up there. With
+``--checkpoint`` every published tick's state is saved; ``--resume`` (a restarted world) starts
+from it: the robots send their command of that tick again and the run goes on (``world.checkpoint``).
 
 Lockstep: tick 0 starts once every robot (and the recorder, unless ``--no-recorder``) is alive;
 then tick k+1 starts only when every live robot's command for tick k is in. The wait is a
 blocking ``recv`` on the command channel: a liveliness change (or a one-second watchdog) wakes
 it with an empty local sample on the ``robot/wake/cmd`` key, so no polling burns the CPU the
-robots need. Realtime: after a warm-up at X_0 (the clock is held until every robot commands with the
-neighbours it should have heard, at most WARM_UP_S), steps of 1/world_hz simulated seconds at
-world_hz x time_scale per wall second with the latest command of each robot; nothing waits.
+robots need. Realtime: after a warm-up at X_0 (the clock held until every robot commands with
+the neighbours it should have heard, at most ``realtime.WARM_UP_S``), steps of 1/world_hz simulated seconds
+at world_hz x time_scale per wall second with the latest command of each robot; nothing waits.
 """
 
 from __future__ import annotations
@@ -32,17 +33,19 @@ from __future__ import annotations
 import argparse
 import threading
 import time
+from functools import partial
+from pathlib import Path
 
 import zenoh
 
 from zflock import keys, protocol
 from zflock.config import Scenario, load_scenario
-from zflock.errors import ProtocolError
+from zflock.errors import CheckpointError, ProtocolError
 from zflock.layouts import State, initial_state
 from zflock.nodes import runner, spec
 from zflock.nodes.plausibility import CommandGate, Plausible, claimed_robot
 from zflock.nodes.runner import Node, Stopped, Waker, run_id, tick_congestion
-from zflock.world import tick
+from zflock.world import checkpoint, realtime, tick
 from zflock.world.members import Braking, Liveness, Members, barrier_take
 from zflock.world.tick import tick_time_ns
 from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session
@@ -50,9 +53,9 @@ from zflock.zenoh_cli import DEFAULT_ROUTER, add_zenoh_arguments, open_session
 WAKE = "wake"  # robot id chunk of the world's local wake-up key (never a number, so never a robot)
 STATUS_EVERY_S = 0.1  # progress status while running [wall s]
 HEALTH_EVERY_S = 1.0
-WARM_UP_S = 5.0  # realtime: longest hold of the clock at t = 0 for the robots to hear each other
 WATCHDOG_S = 1.0  # a waiting world wakes this often to log who it waits for
 DONE_LINGER_S = 5.0  # after done: re-announce until robots and recorder have left, at most this long
+RESUME_GRACE_S = 2.0  # a resumed world starts after this long even if a robot's token is missing (it may be dead)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -60,13 +63,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", required=True, type=run_id, help="run id (one key chunk: A-Z a-z 0-9 _ . -)")
     p.add_argument("--no-recorder", action="store_true", help="start without waiting for a recorder")
     p.add_argument("--start-timeout", type=float, default=120.0, metavar="S", help="abort if the robots are not all alive after S wall seconds (default 120)")
+    p.add_argument("--checkpoint", type=Path, metavar="PATH", help="write the state of every published tick here (world.checkpoint)")
+    p.add_argument("--resume", action="store_true", help="a restarted world: start at --checkpoint's tick, not at X_0")
     add_zenoh_arguments(p, connect=[DEFAULT_ROUTER])
 
 
 class World:
     """The world of run ``run``: its Zenoh declarations, the true state, and the two clocks."""
 
-    def __init__(self, session: zenoh.Session, scn: Scenario, run: str, node: Node) -> None:
+    def __init__(self, session: zenoh.Session, scn: Scenario, run: str, node: Node, ckpt: Path | None = None, resume: bool = False) -> None:
         self.s = session
         self.scn = scn
         self.run = run
@@ -84,6 +89,11 @@ class World:
         # queryable's callback thread reads it: the loop only ever replaces it, never mutates it.
         self.state: State = initial_state(scn)
         self.applied = tick.nothing_applied(self.n)  # over the step that led to ``state``
+        self.ckpt = ckpt
+        self.start_tick = 0  # a resumed world's first tick: its checkpoint's
+        if resume:
+            self.start_tick, self.t_ns, self.state, self.applied = checkpoint.read(ckpt, run, scn, self.ticks)
+            self.tick = self.start_tick
         self.spec_q = spec.serve(session, run, scn, self.current_state, drops)
         self.intake = protocol.Intake(run, self.n, len(scn.obstacles))
         self.plausible = Plausible(scn)
@@ -153,6 +163,8 @@ class World:
             if beta is not None:
                 self.beta_pub[i].put(enc(beta))
             self.odom_pub[i].put(enc(odom))
+        if self.ckpt is not None:
+            checkpoint.write(self.ckpt, self.run, self.scn, self.tick, self.t_ns, st, applied)
 
     # -- commands
     def take(self, sample: zenoh.Sample) -> protocol.Command | None:
@@ -200,14 +212,15 @@ class World:
     # -- start
     def wait_for_start(self, need_recorder: bool, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
+        resumed_by = time.monotonic() + RESUME_GRACE_S if self.start_tick else None
         threading.Thread(target=self._watchdog, daemon=True).start()
         last_status = 0.0
         while True:
             self.live.apply(self.log)
             have_rec = not need_recorder or "recorder" in self.live.nodes
-            if len(self.live.robots) == self.n and have_rec:
-                return True
             now = time.monotonic()
+            if have_rec and (len(self.live.robots) == self.n or (resumed_by is not None and now > resumed_by and self.live.robots)):
+                return True
             if now > deadline:
                 missing = sorted(set(range(self.n)) - self.live.robots)
                 self.log.error("start timeout: robots missing %s%s", missing, "" if have_rec else ", no recorder")
@@ -228,7 +241,7 @@ class World:
         self._last_status = self._last_health = time.monotonic()
         self.running = True
         self.status("running")
-        for k in range(self.ticks):
+        for k in range(self.start_tick, self.ticks):
             self._set_tick(k)
             self._apply_liveness()
             self.publish_tick()
@@ -237,7 +250,7 @@ class World:
 
     def _lockstep_commands(self, k: int) -> dict[int, protocol.Command]:
         """The barrier: block until every robot's command of tick k is in (a death or robot_timeout releases it)."""
-        waiting = self.members.waiting(k, self.live.robots)
+        waiting = self.members.waiting(k, self.live.robots, self.start_tick)
         cmds: dict[int, protocol.Command] = {}
         conflicts: set[int] = set()
         t_wait = time.monotonic()
@@ -275,61 +288,6 @@ class World:
             self._last_health = now
         if self.stop.requested:
             raise Stopped(self.stop.signum)
-
-    def run_realtime(self) -> None:
-        period = self.dt / self.scn.runtime.time_scale  # wall seconds per step
-        latest: dict[int, protocol.Command] = {}
-        self.running = True
-        self.status("running")
-        self._warm_up(period, latest)
-        t0 = self._last_status = self._last_health = time.monotonic()
-        for k in range(self.ticks):
-            self._set_tick(k)
-            delay = t0 + k * period - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -period:
-                self.counters["late_steps"] = self.counters.get("late_steps", 0) + 1
-            _, died = self._apply_liveness()
-            for i in died:
-                latest.pop(i, None)
-            self.publish_tick()
-            self._latest_commands(latest)
-            self._step(latest, k - self.brake_window)  # runtime.brake_after: a late robot's last command holds till then
-            self._tick_done()
-
-    def _latest_commands(self, latest: dict[int, protocol.Command]) -> None:
-        now = time.monotonic()
-        while (sample := self.cmd_sub.try_recv()) is not None:
-            msg = self.take(sample)
-            if msg is None or msg.id not in self.live.robots:
-                continue
-            try:
-                self.gate.admit(msg, self.tick, now)
-            except ProtocolError as exc:
-                self.drops.count(f"cmd_{exc.reason}", str(exc), sender=msg.id)
-                continue
-            latest[msg.id] = msg
-            self._commanded(msg.id)
-
-    def _warm_up(self, period: float, latest: dict[int, protocol.Command]) -> None:
-        """Realtime: hold the clock at X_0 until every live robot commands with the neighbours it
-        should have heard (its neighbours in G(0), rule 1), so that t = 0 means what it means in
-        lockstep; at most WARM_UP_S."""
-        want = tick.initial_neighbours(self.scn, self.state)
-
-        def unheard() -> list[int]:
-            return sorted(k for k in self.live.robots if k not in latest or not want[k] <= set(latest[k].neighbours))
-
-        deadline = time.monotonic() + WARM_UP_S
-        while time.monotonic() < deadline:
-            self._apply_liveness()
-            self.publish_tick()  # X_0, nothing applied yet
-            time.sleep(period)  # robots step on X_0 at their own rate meanwhile
-            self._latest_commands(latest)
-            if not unheard():
-                return
-        self.drops.count("warm_up_timeout", f"robots {unheard()} had not heard all their neighbours")
 
     def _step(self, cmds: dict[int, protocol.Command], oldest: int) -> None:
         """Graph of tick k from the commands of tick >= ``oldest``, the rest braked; then limits and one RK4 step."""
@@ -371,7 +329,7 @@ class World:
                 return 1
             log.info("start: %d robots alive", len(self.live.robots))
             t0 = time.perf_counter()
-            (self.run_realtime if self.realtime else self.run_lockstep)()
+            (partial(realtime.run, self) if self.realtime else self.run_lockstep)()
             wall = time.perf_counter() - t0
             log.info("done: %d ticks in %.2f s wall (%.0f ticks/s); drops %s", self.ticks, wall, self.ticks / wall, self.drops.counters)
             self.finish("done")
@@ -385,9 +343,11 @@ class World:
 def main(conf: zenoh.Config, args: argparse.Namespace, node: Node) -> int:
     scn = load_scenario(args.scenario)  # parsed once here; World serves it (spec.serve) to robots and recorder
     with open_session(conf) as session:
-        world = World(session, scn, args.run, node)
+        world = World(session, scn, args.run, node, args.checkpoint, args.resume)
         return world.serve_run(not args.no_recorder, args.start_timeout)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.resume and args.checkpoint is None:
+        raise CheckpointError("--resume needs --checkpoint PATH: the state to resume from")
     return runner.run(args, "world", main)

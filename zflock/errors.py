@@ -33,3 +33,7 @@ class TruncatedRecordingError(RecordingError):
 
 class LaunchError(ZflockError):
     """A process of a distributed run failed to start, or the run could not complete."""
+
+
+class CheckpointError(ZflockError):
+    """A world checkpoint is missing, unreadable, or of another run or flock."""
