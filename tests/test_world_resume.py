@@ -132,3 +132,26 @@ def test_zflock_run_restarts_a_killed_world_and_recorder_and_the_run_equals_sim(
     assert held[: killed_at + 50].all() and held[-1], f"ticks missing around the world's restart at {killed_at}: {np.flatnonzero(~held)[:10]}"
     err_m = float(np.abs(traj[held][..., :2] - ref[held][..., :2]).max())
     assert err_m <= 1e-9, f"world killed at tick {killed_at}, resumed: {err_m} m from zflock sim"
+
+
+def test_a_resumed_worlds_checkpoints_are_the_newest_and_a_torn_slot_leaves_the_other(tmp_path):
+    """Kills: slots numbered from 1 again after a resume (the old world's later tick would win), a
+    reader that trusts a slot whose bytes were torn by a kill (CRC)."""
+    from zflock.layouts import initial_state
+
+    scn = with_overrides(load_scenario("paper-free"), robots=4)
+    st, ap, p = initial_state(scn), nothing_applied(4), tmp_path / "c"
+    w = checkpoint.Writer(p, "r", scn)
+    for k in range(10):
+        w.write(k, k, st, ap)
+    w.close()
+    again = checkpoint.Writer(p, "r", scn)  # the resumed world, from tick 9 back to tick 3 (say)
+    again.write(3, 3, st, ap)
+    assert checkpoint.read(p, "r", scn, 100)[0] == 3, "a resumed world's checkpoint lost to the old world's"
+    again.write(4, 4, st, ap)
+    again.close()
+    data = bytearray(p.read_bytes())
+    slot = (again.seq % 2) * again.slot  # the newest (tick 4): tear it
+    data[slot + 40] ^= 0xFF
+    p.write_bytes(bytes(data))
+    assert checkpoint.read(p, "r", scn, 100)[0] == 3, "a torn slot was read, or the whole one lost with it"

@@ -89,11 +89,12 @@ class World:
         # queryable's callback thread reads it: the loop only ever replaces it, never mutates it.
         self.state: State = initial_state(scn)
         self.applied = tick.nothing_applied(self.n)  # over the step that led to ``state``
-        self.ckpt = ckpt
+        self.ckpt = checkpoint.Writer(ckpt, run, scn) if ckpt is not None and not resume else None
         self.start_tick = 0  # a resumed world's first tick: its checkpoint's
         if resume:
             self.start_tick, self.t_ns, self.state, self.applied = checkpoint.read(ckpt, run, scn, self.ticks)
             self.tick = self.start_tick
+            self.ckpt = checkpoint.Writer(ckpt, run, scn)  # after reading: it writes the slots over
         self.spec_q = spec.serve(session, run, scn, self.current_state, drops)
         self.intake = protocol.Intake(run, self.n, len(scn.obstacles))
         self.plausible = Plausible(scn)
@@ -164,7 +165,7 @@ class World:
                 self.beta_pub[i].put(enc(beta))
             self.odom_pub[i].put(enc(odom))
         if self.ckpt is not None:
-            checkpoint.write(self.ckpt, self.run, self.scn, self.tick, self.t_ns, st, applied)
+            self.ckpt.write(self.tick, self.t_ns, st, applied)
 
     # -- commands
     def take(self, sample: zenoh.Sample) -> protocol.Command | None:
