@@ -105,6 +105,8 @@ def test_robust_controller_under_loss_and_a_radio_partition_equals_sim(tmp_path)
     cut = {n: c.get("injected_partition", 0) for n, c in g["health"].items() if n.startswith("robot")}
     # 100 ticks of the window, 2 senders across the cut for each of the 4 receivers (before the loss draw).
     assert all(v == 200 for v in cut.values()), f"states cut per robot over 100 ticks x 2 senders across: {cut}"
+    said = g["comm"]["faults"]["injected"]["partitions"]
+    assert said == [{"robots": [0, 1], "start_s": 0.5, "duration_s": 1.0}], f"the analysis' injected partitions: {said}"
 
 
 def test_realtime_delay_in_wall_ms_on_one_robots_links(tmp_path):

@@ -138,6 +138,8 @@ def link_lines(c: dict) -> list[str]:
         ("reordered", inj["reorder"], got["reorder_rate"], ""), ("duplicated", inj["duplicate"], got["duplicate_rate"], ""),
     ]
     out += [f"    {name:<16} {_num(a, '.4g'):>9} -> {_num(b, '.4g'):<9}{u}" for name, a, b, u in rows]
+    for p in inj.get("partitions", []):  # measured loss above includes what they cut
+        out.append(f"    radio partition  robots {p['robots']} cut off over [{p['start_s']:g}, {p['start_s'] + p['duration_s']:g}) s")
     return out
 
 
@@ -247,6 +249,7 @@ class LinkStats:
             "loss": faults.stationary_loss(lv), "burst_mean": faults.mean_burst(lv),
             "delay_mean": faults.mean_delay(lv) if lock else f.delay_ms + f.jitter_ms / 2, "delay_unit": "ticks" if lock else "ms",
             "reorder": f.reorder, "duplicate": f.duplicate, "receivers": list(f.receivers), "senders": list(f.senders),
+            "partitions": [msgspec.to_builtins(p) for p in f.partitions],
         }
         faulted = self.summary(on)
         clean = self.summary(~on & ~np.eye(n, dtype=bool))
