@@ -98,6 +98,9 @@ def _process_row(study: str, controller: str, level) -> dict:
     scn = load_scenario(study)
     scn = msgspec.structs.replace(scn, controller=msgspec.structs.replace(scn.controller, kind=controller))
     got = faults_real.run_row(scn, level)
+    if "error" in got:  # the row says so; the campaign goes on
+        return {"study": study, "controller": controller, "level": level.name, "settings": "", "r0": scn.params.r0,
+                "verdict": [f"run failed: {got['error']} (logs in {got['logs']})"], "goals": None, "wall_s": got["wall_s"]}
     doc = got["doc"]
     goals = {k: doc[k] for k in Goals.__struct_fields__ if k in doc}  # the analysis' JSON holds the goals at its top
     # Splits are allowed while someone is braked by the fault (dead, cut off) and REJOIN_S after.
@@ -154,12 +157,18 @@ def table(rows: list[dict]) -> str:
     lines = [head, "|" + "---|" * head.count(" | ") + "---|"]
     for r in rows:
         g = r["goals"]
+        if g is None:
+            lines.append(f"| {r['study']} | {r['controller']} | {r['level']} |" + " |" * 7 + f" **{'; '.join(r['verdict'])}** |")
+            continue
         clearance = "" if g["obstacle_clearance"] is None else f"{g['obstacle_clearance']:.3f}"
         if g["last_split_s"] is None:
             conn = "every tick"
         else:
             conn = f"split {g['split_ticks']} ticks, last {g['last_split_s']:.2f} s"
         ok = "met" if not r["verdict"] else "**missed**: " + "; ".join(r["verdict"])
+        if "braked" in r:  # a process row: what the world braked, what no recording holds
+            ticks = sum(v["ticks"] for v in r["braked"].values())
+            ok += f" (braked {ticks} robot-ticks" + (f"; recording gaps {r['recording_gaps']}" if r["recording_gaps"] else "") + ")"
         lines.append(
             f"| {r['study']} | {r['controller']} | {r['level']} | {g['d_min']:.3f} | {clearance} | {conn} | {_fmt(g['t_heading_s'])} | "
             f"{_fmt(g['t_speed_s'])} | {g['max_abs_u']:.2f} ({g['bound_u']:.0f}) | {g['max_abs_tau']:.2f} ({g['bound_tau']:.2f}) | {ok} |"
@@ -207,6 +216,8 @@ def run(args: argparse.Namespace) -> int:
     if args.processes:  # one at a time: each is a whole distributed run on this machine
         for k, job in enumerate(jobs, 1):
             rows.append(_process_row(*job))
+            if args.json:  # after every row: hours of runs are not lost to a late failure
+                args.json.write_text(json.dumps(rows, indent=1) + "\n")
             print(f"zflock faults: {k}/{len(jobs)} {rows[-1]['study']} {rows[-1]['controller']} {rows[-1]['level']} ({rows[-1]['wall_s']} s)", file=sys.stderr)
     else:
         with concurrent.futures.ProcessPoolExecutor(max_workers=min(args.jobs, len(jobs))) as pool:

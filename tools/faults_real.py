@@ -8,8 +8,12 @@ A row is a whole lockstep run of the study in real processes, the fault applied 
 - ``world`` / ``recorder``: SIGKILLed; ``zflock run`` starts it again (``tools.supervise``): the
   world from its checkpoint, the recorder into the run's next part;
 - ``netns``: robots 10-14 on a host of their own (a network namespace, ``tools.netns``), cut off
-  by nftables for S wall seconds, world link included: past ``runtime.robot_timeout`` the world
-  goes on without them (braked), past the Zenoh lease their sessions close; healed, they rejoin.
+  by nftables for S wall seconds, world link included. With BLOCK (lockstep) the router holds
+  every publisher up until the Zenoh lease (10 s) closes the cut links, so the whole flock stalls;
+  ``runtime.robot_timeout`` is set to NETNS_ROBOT_TIMEOUT_S for these rows, or the world would
+  declare the robots it could still reach dead too (seen at the default 10 s: every robot braked,
+  the world's own link closed). Past the lease the world goes on without the cut robots (braked);
+  healed, they rejoin.
 
 Its goals come from the run's recording (``zflock analyze``), as any run's.
 """
@@ -18,6 +22,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -37,6 +42,7 @@ ROBOT_VICTIM = 7
 ROBOT_BACK_S = 5.0
 CUT_OFF = [10, 11, 12, 13, 14]
 CLI = [sys.executable, "-m", "zflock.tools.cli"]
+NETNS_ROBOT_TIMEOUT_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -137,6 +143,7 @@ def netns_row(scn: Scenario, seconds: float, work: Path) -> dict:
     from zflock.tools.netns import Hosts
 
     path = work / "scenario.toml"
+    scn = msgspec.structs.replace(scn, runtime=msgspec.structs.replace(scn.runtime, robot_timeout=NETNS_ROBOT_TIMEOUT_S))
     path.write_text(to_toml(scn))
     run, ckpt, mcap = "campaign", work / "world.ckpt", work / "run.mcap"
     hosts = Hosts()
@@ -180,8 +187,13 @@ def netns_row(scn: Scenario, seconds: float, work: Path) -> dict:
 
 
 def run_row(scn: Scenario, level: ProcessLevel) -> dict:
-    with tempfile.TemporaryDirectory(prefix="zflock-faults-") as tmp:
-        work = Path(tmp)
-        t0 = time.perf_counter()
+    """``{"doc": the run's analysis, "wall_s"}``, or ``{"error": why, "logs": where they were kept}``
+    for a run that did not end well (its folder is kept then; a good run's is removed)."""
+    work = Path(tempfile.mkdtemp(prefix="zflock-faults-"))
+    t0 = time.perf_counter()
+    try:
         doc = netns_row(scn, level.seconds, work) if level.kind == "netns" else launcher_row(scn, level.kind, work)
-        return {"doc": doc, "wall_s": round(time.perf_counter() - t0, 1)}
+    except (LaunchError, subprocess.SubprocessError, OSError, ValueError) as exc:
+        return {"error": str(exc), "logs": str(work), "wall_s": round(time.perf_counter() - t0, 1)}
+    shutil.rmtree(work, ignore_errors=True)
+    return {"doc": doc, "wall_s": round(time.perf_counter() - t0, 1)}
