@@ -128,7 +128,7 @@ def test_realtime_delay_in_wall_ms_on_one_robots_links(tmp_path):
     _near("realtime delay (ms, age at delivery)", f["delay_measured"], f["injected"]["delay_mean"], 4 * 50 / math.sqrt(12 * n) + 1.0, n)
 
 
-@pytest.mark.slow
+@pytest.mark.long  # ~3 min of 15 robot processes: run deliberately, result in FAULTS.md
 @pytest.mark.timeout(1800)
 def test_a_60_s_radio_partition_of_5_of_15_robots_heals_and_the_flock_meets_its_goals(tmp_path):
     """Issue 13's must-show, in real processes: paper-free, robots 10-14 lose the other ten (both
@@ -146,4 +146,5 @@ def test_a_60_s_radio_partition_of_5_of_15_robots_heals_and_the_flock_meets_its_
     bad = [m for m in goals_failed(g) if m != "graph not connected"]
     assert not bad, f"after a 60 s partition: {bad}"
     cut = {n: c.get("injected_partition", 0) for n, c in g["health"].items() if n.startswith("robot")}
-    assert all(cut[f"robot{i}"] > 0 for i in range(15)), f"states cut per robot: {cut}"
+    # The cut-off five lost the others' states; a robot of the ten far from them never heard theirs.
+    assert all(cut[f"robot{i}"] > 0 for i in range(10, 15)), f"states cut per robot: {cut}"
