@@ -95,7 +95,8 @@ class Supervisor:
                     self._restart(world, ["--resume"])
                 for name in ("router", "recorder"):
                     c = self.child(name)
-                    if c is not None and not c.alive():
+                    # A recorder ends by itself (0) once the world said done, while the world lingers.
+                    if c is not None and not c.alive() and not (c.proc.returncode == 0 and self._ending()):
                         self._restart(c, [])
                 for c in self.launch.children:
                     if c.name.startswith("robot") and not self._ending() and not c.alive() and c.name not in self.dead_robots:
