@@ -155,3 +155,66 @@ def test_a_resumed_worlds_checkpoints_are_the_newest_and_a_torn_slot_leaves_the_
     data[slot + 40] ^= 0xFF
     p.write_bytes(bytes(data))
     assert checkpoint.read(p, "r", scn, 100)[0] == 3, "a torn slot was read, or the whole one lost with it"
+
+
+class _Proc:
+    def __init__(self, rc: int | None) -> None:
+        self.returncode = rc
+
+    def poll(self) -> int | None:
+        return self.returncode
+
+
+class _Launch:
+    """A launcher's children as the supervisor sees them (unit test of its decisions: no processes)."""
+
+    def __init__(self, **rcs: int | None) -> None:
+        from zflock.tools.launcher import Child
+
+        self.children = [Child(name, _Proc(rc), Path(f"{name}.log"), [name]) for name, rc in rcs.items()]
+        self.restarted: list[tuple[str, list[str]]] = []
+
+    def restart(self, old, extra):
+        self.restarted.append((old.name, extra))
+        new = type(old)(old.name, _Proc(None), old.log, old.argv + extra)
+        self.children[self.children.index(old)] = new
+        return new
+
+    def tail(self, child) -> str:
+        return ""
+
+
+def test_the_supervisor_restarts_what_died_not_what_ended():
+    """Kills: a recorder started again after it ended by itself at the world's done (the run then
+    waits on a recorder with nothing to record), a world restarted without --resume, one restarted
+    when it never wrote a checkpoint, restarts without end."""
+    from zflock import protocol
+    from zflock.errors import LaunchError
+    from zflock.nodes.runner import StopSignals
+    from zflock.tools.supervise import MAX_RESTARTS, Supervisor
+
+    scn = load_scenario("paper-free")
+    done = protocol.WorldStatus(run="r", tick=10, t_ns=0, state="done", ticks=10, alive=[], wall_ns=0)
+    running = protocol.WorldStatus(run="r", tick=5, t_ns=0, state="running", ticks=10, alive=[], wall_ns=0)
+    stop = StopSignals()
+
+    la = _Launch(world=None, recorder=0, router=None)
+    sup = Supervisor(la, scn, "r", stop, lambda: True)
+    sup.last = done
+    assert not sup.check() and la.restarted == [], f"a recorder that ended at done was restarted: {la.restarted}"
+
+    la = _Launch(world=-9, recorder=-9, router=None)
+    sup = Supervisor(la, scn, "r", stop, lambda: True)
+    sup.last = running
+    assert not sup.check() and la.restarted == [("world", ["--resume"]), ("recorder", [])], la.restarted
+
+    la = _Launch(world=1, recorder=None, router=None)
+    assert Supervisor(la, scn, "r", stop, lambda: False).check() and la.restarted == [], "a world with no checkpoint restarted"
+
+    la = _Launch(world=None, recorder=-9, router=None)
+    sup = Supervisor(la, scn, "r", stop, lambda: True)
+    sup.last = running
+    with pytest.raises(LaunchError, match=f"for the {MAX_RESTARTS + 1}th time"):
+        for _ in range(MAX_RESTARTS + 1):
+            sup.check()
+            la.children[1].proc.returncode = -9

@@ -64,6 +64,25 @@ class Supervisor:
     def _ending(self) -> bool:
         return self.last is not None and self.last.state in ("done", "aborted")
 
+    def check(self) -> bool:
+        """One look at the children (``last``: the world's latest status): restart the dead, say
+        who died; True once the world has exited for good."""
+        world = self.child("world")
+        if not world.alive():
+            if world.proc.returncode == 0 or self._ending() or not self.can_resume():
+                return True  # done, or it never got to a tick: nothing to go on from
+            self._restart(world, ["--resume"])
+        for name in ("router", "recorder"):
+            c = self.child(name)
+            # A recorder ends by itself (0) once the world said done, while the world lingers.
+            if c is not None and not c.alive() and not (c.proc.returncode == 0 and self._ending()):
+                self._restart(c, [])
+        for c in self.launch.children:
+            if c.name.startswith("robot") and not self._ending() and not c.alive() and c.name not in self.dead_robots:
+                self.dead_robots.add(c.name)
+                _say(f"{c.name} exited with {c.proc.returncode}; see {c.log}")
+        return False
+
     def watch(self, session: zenoh.Session, show: bool) -> protocol.WorldStatus | None:
         """Until the world has exited for good (0, or out of restarts): the world's last status."""
         sub = session.declare_subscriber(keys.status(self.run), zenoh.handlers.FifoChannel(4096))
@@ -87,21 +106,10 @@ class Supervisor:
                 if self.stop.requested:
                     raise Stopped(self.stop.signum)
                 drain()
-                world = self.child("world")
-                if not world.alive():
+                if not self.child("world").alive():
                     drain()  # its last words
-                    if world.proc.returncode == 0 or self._ending() or not self.can_resume():
-                        return self.last  # done, or it never got to a tick: nothing to go on from
-                    self._restart(world, ["--resume"])
-                for name in ("router", "recorder"):
-                    c = self.child(name)
-                    # A recorder ends by itself (0) once the world said done, while the world lingers.
-                    if c is not None and not c.alive() and not (c.proc.returncode == 0 and self._ending()):
-                        self._restart(c, [])
-                for c in self.launch.children:
-                    if c.name.startswith("robot") and not self._ending() and not c.alive() and c.name not in self.dead_robots:
-                        self.dead_robots.add(c.name)
-                        _say(f"{c.name} exited with {c.proc.returncode}; see {c.log}")
+                if self.check():
+                    return self.last
                 time.sleep(0.05)  # the launcher only watches: a relaxed poll costs the robots nothing
         finally:
             bar.close()
