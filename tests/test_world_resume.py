@@ -96,9 +96,10 @@ def _checkpoint_tick(folder: Path, scn) -> int:
 def test_zflock_run_restarts_a_killed_world_and_recorder_and_the_run_equals_sim(tmp_path):
     """``zflock run`` as a user runs it; its world SIGKILLed mid-run, then its recorder: the
     launcher starts each again (the world from its checkpoint, the recorder into a second part),
-    the run ends done (exit 0) and its report reads both parts: the goals of ``zflock sim``, a
-    trajectory equal to sim within 1e-9 wherever a part holds it, one recording gap (what the killed
-    recorder held unwritten). Kills: a launcher that ends the run when its world dies (as before),
+    the run ends done (exit 0) and its report reads both parts: the robots and bounds of ``zflock
+    sim``, convergence no later and d_min no smaller than sim's (the gap can only hide), a trajectory
+    equal to sim within 1e-9 wherever a part holds it, one recording gap (what the killed recorder
+    held unwritten). Kills: a launcher that ends the run when its world dies (as before),
     a restarted world without --resume (from X_0: the trajectory jumps), a report of the first
     part only (its last tick short of the run's)."""
     scn = with_overrides(load_scenario("paper-free", seed=9), robots=5, duration=20.0)
@@ -124,8 +125,11 @@ def test_zflock_run_restarts_a_killed_world_and_recorder_and_the_run_equals_sim(
     rec = doc["recording"]
     assert [Path(p).name for p in rec["parts"]] == ["run.mcap", "run.part2.mcap"] and len(rec["gaps"]) == 1, rec
     want = msgspec.to_builtins(simulate(scn).goals)
-    got = {k: doc[k] for k in ("robots", "bound_u", "bound_tau", "t_speed_s", "t_heading_s", "connected", "d_min")}
+    got = {k: doc[k] for k in ("robots", "bound_u", "bound_tau", "connected")}
     assert got == pytest.approx({k: want[k] for k in got}), f"goals of both parts {got}\nzflock sim {want}"
+    # The gap can only hide: a violation there makes convergence look earlier, a closer pair is unseen.
+    hidden = {k: (doc[k], want[k]) for k in ("t_speed_s", "t_heading_s") if doc[k] > want[k] + 1e-9}
+    assert not hidden and doc["d_min"] >= want["d_min"] - 1e-9, f"gap {rec['gaps']}: analysis {hidden}, d_min {doc['d_min']} vs sim {want['d_min']}"
     traj = trajectory(folder)
     ref = simulate(scn, keep_trajectory=True).trajectory
     held = ~np.isnan(traj[..., 0]).any(axis=1)
