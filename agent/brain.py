@@ -9,6 +9,7 @@ Which states a decision uses is ARCHITECTURE.md's information model (step 3).
 
 from __future__ import annotations
 
+import itertools
 import operator
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -20,6 +21,12 @@ from zflock.agent import control, robust
 from zflock.config import Scenario
 
 _by_id = operator.attrgetter("id")
+_by_obstacle = operator.attrgetter("obstacle")
+_NO_NEIGHBOURS = np.zeros((0, 4))
+_NO_NEIGHBOURS.setflags(write=False)
+# Beyond this squared distance a neighbour is certainly no edge: np.hypot is within an ulp of the true
+# distance, dx^2 + dy^2 within a few, and this is R^2 (1 + 1e-6)^2.
+_REACH = 1.0 + 1e-6
 BRAKE_S = 0.5  # time constant of the robot's own braking command [simulated s]
 
 
@@ -63,6 +70,7 @@ class Brain:
         self.v_r = scn.leader.v_r if scn.leader is not None else 0.0
         self.edges: set[int] = set()
         self.started = False
+        self.reach2 = (scn.params.R * _REACH) ** 2
         # "plain": the paper's law as is, one state per neighbour taken as q_j(t) now. "robust"
         # ([controller] kind, agent/robust.py has the long form and the measurements), around the same laws:
         # 1. memory with a TTL: on a lossy radio a neighbour lost for one tick keeps entering the laws
@@ -97,43 +105,48 @@ class Brain:
         if self.memory is not None:
             self.memory.update(neighbours, odom.t_ns)
             neighbours = self.memory.neighbours_at(odom.t_ns)
-        nbs = sorted((s for s in neighbours if s.id != self.id), key=_by_id)
-        nb = np.array([(s.x, s.y, s.theta, s.v) for s in nbs], dtype=float).reshape(-1, 4)  # (E0, 4)
-        q = np.array([[odom.x, odom.y]])  # (1, 2)
-        d = q - nb[:, 0:2]
-        r = np.hypot(d[:, 0], d[:, 1])  # (E0,)
-        was = np.array([s.id in self.edges for s in nbs], dtype=bool)
-        present = control.hysteresis_edges(was, r, np.full(r.shape, not self.started), p)
-        if not self.started and (r < p.R).any():
-            self.started = True
-        keep = present.tolist()
-        used = [s for s, k in zip(nbs, keep) if k]
-        self.edges = {s.id for s in used}
-        kept = nb[present]  # (E, 4)
-
-        agents = sorted(agents, key=lambda g: g.obstacle)
+        used, kept, r = self._edges(odom, neighbours)  # N_i, its (E, 4) rows dx, dy, theta, v and (E,) r
+        if agents:
+            agents = sorted(agents, key=_by_obstacle)
         beta = agents_to_arrays(agents)
         t = odom.t_ns * 1e-9
-        e = len(used)
-        own = np.array([odom.theta, odom.v, odom.w])
+        # theta, v, w (1,) and q (1, 2) as views of one array; contiguous ones, as the simulator's are
+        # (numpy's sin and cos must take the same loop for the same numbers)
+        own = np.array([odom.theta, odom.v, odom.w, odom.x, odom.y])
         cmd = control.commands(
-            theta=own[0:1],
-            v=own[1:2],
-            w=own[2:3],
-            q=q,
-            owner=np.zeros(e, dtype=np.int64),
-            q_nb=kept[:, 0:2],
-            theta_nb=kept[:, 2],
-            v_nb=kept[:, 3],
-            beta_owner=np.zeros(len(agents), dtype=np.int64),
-            beta=beta,
-            theta_r=p.theta_r + p.theta_r_rate * t,
-            theta_r_rate=p.theta_r_rate,
-            is_leader=self.is_leader,
-            v_r=self.v_r,
-            p=p,
+            theta=own[0:1], v=own[1:2], w=own[2:3], q=own[None, 3:5],
+            owner=np.zeros(len(used), dtype=np.int64),
+            q_nb=None,  # nb_offset: the offsets and distances the edge rule used
+            theta_nb=kept[:, 2], v_nb=kept[:, 3],
+            beta_owner=np.zeros(len(agents), dtype=np.int64), beta=beta,
+            theta_r=p.theta_r + p.theta_r_rate * t, theta_r_rate=p.theta_r_rate,
+            is_leader=self.is_leader, v_r=self.v_r, p=p,
+            nb_offset=(kept[:, 0], kept[:, 1], r),
         )
         u, tau, clamped = float(cmd.u[0]), float(cmd.tau[0]), False
         if self.memory is not None:
             u, tau, clamped = self.memory.clamp(u, tau, robust.feedforward(agents))
         return Decision(u, tau, [s.id for s in used], [s.tick for s in used], [g.obstacle for g in agents], float(cmd.theta_ref[0]), clamped)
+
+    def _edges(self, odom: protocol.Odometry, neighbours: Sequence[protocol.RobotState]) -> tuple[list[protocol.RobotState], np.ndarray, np.ndarray]:
+        """The hysteresis graph's step: the neighbours that are edges now (ascending ids), their rows
+        (q_i - q_j as numpy's q - q_j gives it, theta_j, v_j) and distances; updates edges and started."""
+        p = self.params
+        ox, oy, me, reach2 = odom.x, odom.y, self.id, self.reach2
+        # A state farther than R (by far more than rounding: reach2) is no edge under any rule and
+        # starts no graph, so only the others go to the edge rule: the same edges, fewer numbers.
+        near = [s for s in neighbours if s.id != me and (dx := ox - s.x) * dx + (dy := oy - s.y) * dy < reach2]
+        near.sort(key=_by_id)
+        if not near:
+            self.edges = set()
+            return [], _NO_NEIGHBOURS, _NO_NEIGHBOURS[:, 0]
+        nb = np.array([(ox - s.x, oy - s.y, s.theta, s.v) for s in near])  # (E0, 4); its columns are views
+        r = np.hypot(nb[:, 0], nb[:, 1])  # (E0,)
+        edges = self.edges
+        was = np.array([s.id in edges for s in near], dtype=bool)
+        present = control.hysteresis_edges(was, r, np.True_ if not self.started else np.False_, p)
+        if not self.started and (r < p.R).any():
+            self.started = True
+        used = list(itertools.compress(near, present.tolist()))
+        self.edges = {s.id for s in used}
+        return used, nb[present], r[present]

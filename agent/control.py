@@ -12,6 +12,7 @@ Headings are continuous reals and are never wrapped here (READINGS: wrapping mak
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -62,9 +63,18 @@ class Bump(NamedTuple):
 
 def bump(p: LawParams) -> Bump:
     """p1 = -U_M/(h1 I0), p2 = +U_M/(h2 I0) so U falls from U_M to 0 on (r0, a) and rises back on (A, R0) (READINGS)."""
+    return _bump_of(p)[0]
+
+
+@functools.lru_cache(maxsize=64)
+def _bump_of(p: LawParams) -> tuple[Bump, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``bump(p)``, once per LawParams (frozen, so hashable), with phi's constants per side of the
+    split (a + A)/2 as arrays for ``_phi_live``: split (1,), then centre, half width, peak (2,) each,
+    [0] the repulsive bump (r < split), [1] the attractive one (Python floats cost a conversion per call)."""
     h1 = (p.a - p.r0) / 2.0
     h2 = (p.R0 - p.A) / 2.0
-    return Bump(-p.U_M / (h1 * I0), p.U_M / (h2 * I0), (p.r0 + p.a) / 2.0, (p.R0 + p.A) / 2.0, h1, h2)
+    b = Bump(-p.U_M / (h1 * I0), p.U_M / (h2 * I0), (p.r0 + p.a) / 2.0, (p.R0 + p.A) / 2.0, h1, h2)
+    return b, *(_read_only(np.array(c)) for c in ((0.5 * (p.a + p.A),), (b.s0, b.s1), (b.h1, b.h2), (b.p1, b.p2)))
 
 
 def _bump_kernel(x: np.ndarray) -> np.ndarray:
@@ -94,15 +104,28 @@ def phi(r: np.ndarray, p: LawParams, *, repulsive_only: bool = False) -> np.ndar
     Zero below r0, on the dead zone [a, A] and beyond R0. ``repulsive_only`` keeps only the
     (r0, a) branch: obstacle agents never attract (READINGS, Obstacles).
     """
-    b = bump(p)
     r = np.asarray(r, dtype=float)
+    live, ph = _phi_live(r.reshape(-1), p, repulsive_only)
+    out = np.zeros(r.size)
+    out[live] = ph
+    return out.reshape(r.shape)
+
+
+def _phi_live(r: np.ndarray, p: LawParams, repulsive_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(live, phi(r)[live]): the indices of r (E,) inside a bump's open support, ascending, and phi
+    there; phi is exactly 0 at every other index. Few numpy calls: a robot has a few edges."""
+    b, split, centre, half, peak = _bump_of(p)
     if repulsive_only:
-        return b.p1 * _bump_kernel((r - b.s0) / b.h1)
-    # The supports (r0, a) and (A, R0) are disjoint: one kernel call, on the bump each r can be in
-    # (the same numbers as the sum of both bumps, with half the numpy calls).
-    near = r < 0.5 * (p.a + p.A)
-    x = np.where(near, (r - b.s0) / b.h1, (r - b.s1) / b.h2)
-    return np.where(near, b.p1, b.p2) * _bump_kernel(x)
+        x = (r - b.s0) / b.h1
+    else:  # the supports are disjoint: one kernel, on the bump r can be in (np.where(r < split, ...)'s numbers)
+        side = split.searchsorted(r, "right")  # 0 exactly where r < split (NaN: 1)
+        x = (r - centre[side]) / half[side]
+    live = (np.abs(x) < 1.0).nonzero()[0]
+    if not live.size:
+        return live, x[live]
+    sq = x[live] ** 2
+    # _bump_kernel's exp(-x^2 / (1 - x^2)): x^2 / (x^2 - 1) is the same number, one call fewer
+    return live, (b.p1 if repulsive_only else peak[side[live]]) * np.exp(sq / (sq - 1.0))
 
 
 def phi_max(p: LawParams) -> float:
@@ -169,14 +192,14 @@ def near_edge_thresholds(r: np.ndarray, p: LawParams) -> np.ndarray:
 def hysteresis_edges(was_edge: np.ndarray, r: np.ndarray, initial: np.ndarray, p: LawParams) -> np.ndarray:
     """The neighbour graph's edge rule (paper, PROBLEM FORMULATION, rules 1-4; R = R0).
 
-    was_edge, initial: (E,) bool; r: (E,) -> (E,) bool.
+    was_edge: (E,) bool; initial: (E,) bool, or one bool for every edge; r: (E,) -> (E,) bool.
     Rule 1 (``initial``): an edge iff eps1 < r < R - eps2. Later, rule 3: an absent edge is added
     when r < R - eps2; rule 4: a present edge is kept while r < R; rule 2 (its "(0)" read as
     "(t)", READINGS): removed once r >= R.
     """
     R = p.R
     later = (r < R - p.eps2) | (was_edge & (r < R))
-    if not initial.any():  # the common case once every robot's graph has started
+    if not np.count_nonzero(initial):  # the common case once every robot's graph has started (a bool or (E,))
         return later
     rule1 = (r > p.eps1) & (r < R - p.eps2)
     return np.where(initial, rule1, later)
@@ -198,13 +221,7 @@ class ProjectionAgents(NamedTuple):
 
 
 def project_on_circle(
-    q: np.ndarray,
-    theta: np.ndarray,
-    v: np.ndarray,
-    w: np.ndarray,
-    u: np.ndarray,
-    centre: np.ndarray,
-    radius: np.ndarray,
+    q: np.ndarray, theta: np.ndarray, v: np.ndarray, w: np.ndarray, u: np.ndarray, centre: np.ndarray, radius: np.ndarray
 ) -> ProjectionAgents:
     """Projection agent of a robot onto a circular obstacle (paper, Avoidance of Obstacles).
 
@@ -247,16 +264,8 @@ def project_on_circle(
 
 
 def speed_law(
-    theta: np.ndarray,
-    v: np.ndarray,
-    q: np.ndarray,
-    owner: np.ndarray,
-    q_nb: np.ndarray,
-    v_nb: np.ndarray,
-    p: LawParams,
-    *,
-    repulsive_only: bool = False,
-    nb_offset: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    theta: np.ndarray, v: np.ndarray, q: np.ndarray, owner: np.ndarray, q_nb: np.ndarray, v_nb: np.ndarray, p: LawParams,
+    *, repulsive_only: bool = False, nb_offset: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Speed law u_i = -sum_j grad_{q_i}U . e(theta_i) - sum_j sigma1(v_i - v_j) (paper, eq. proto.1sdesign.speed).
 
@@ -276,33 +285,27 @@ def speed_law(
     dx, dy, r = nb_offset
     per_edge = -saturate(v.take(owner) - v_nb, p.L1, p.M1)
     # Where phi = 0 the gradient term is exactly +-0 and the edge adds -sigma1 alone, so it is
-    # computed on the live edges only (the dead zone holds most of them): the sums are the same.
-    ph = phi(r, p, repulsive_only=repulsive_only)
-    live = ph.nonzero()[0]  # ph is (E,): the method skips flatnonzero's Python wrapper
+    # computed on the live edges only (the dead zone holds most of them): the sums are the same (a
+    # bincount sum starts at +0, so no +-0 term, e.g. an exp underflowing to 0, changes it).
+    live, ph = _phi_live(r, p, repulsive_only)
     if live.size:
-        lo = owner.take(live)
-        scale = ph.take(live) / r.take(live)  # phi != 0 only at r > r0 > 0
-        gx, gy = dx.take(live) * scale, dy.take(live) * scale
+        lo = owner[live]  # [] on 1-D arrays: take's numbers, cheaper on a robot's few edges
+        scale = ph / r[live]  # live only at r > r0 > 0
+        gx, gy = dx[live] * scale, dy[live] * scale
         # Trigonometry per robot or per edge, whichever is fewer: the same numbers either way.
         if live.size >= m:
-            cos, sin = np.cos(theta).take(lo), np.sin(theta).take(lo)
+            cos, sin = np.cos(theta)[lo], np.sin(theta)[lo]
         else:
-            th = theta.take(lo)
+            th = theta[lo]
             cos, sin = np.cos(th), np.sin(th)
         along = gx * cos + gy * sin
-        per_edge[live] = -along + per_edge[live]  # = -along - sigma1, as in the law
+        per_edge[live] = per_edge[live] - along  # = -along - sigma1 as in the law (x - a is -a + x, to the bit)
     return np.bincount(owner, weights=per_edge, minlength=m)
 
 
 def heading_law(
-    theta: np.ndarray,
-    w: np.ndarray,
-    owner: np.ndarray,
-    theta_nb: np.ndarray,
-    theta_r: np.ndarray,
-    theta_r_dot: np.ndarray,
-    theta_r_ddot: np.ndarray,
-    p: LawParams,
+    theta: np.ndarray, w: np.ndarray, owner: np.ndarray, theta_nb: np.ndarray,
+    theta_r: np.ndarray, theta_r_dot: np.ndarray, theta_r_ddot: np.ndarray, p: LawParams,
 ) -> np.ndarray:
     """Heading law tau_i = theta_r'' - sigma2(theta_i' - theta_r') - k/(n_i+1) [(n_i+1) theta_i - sum theta_j - theta_r] (eq. tauidesign).
 
@@ -329,23 +332,11 @@ class Commands(NamedTuple):
 
 
 def commands(
-    theta: np.ndarray,
-    v: np.ndarray,
-    w: np.ndarray,
-    q: np.ndarray,
-    owner: np.ndarray,
-    q_nb: np.ndarray | None,
-    theta_nb: np.ndarray,
-    v_nb: np.ndarray,
-    beta_owner: np.ndarray,
-    beta: ProjectionAgents,
-    theta_r: float,
-    theta_r_rate: float,
-    is_leader: np.ndarray,
-    v_r: float,
-    p: LawParams,
-    *,
-    nb_offset: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    theta: np.ndarray, v: np.ndarray, w: np.ndarray, q: np.ndarray,
+    owner: np.ndarray, q_nb: np.ndarray | None, theta_nb: np.ndarray, v_nb: np.ndarray,
+    beta_owner: np.ndarray, beta: ProjectionAgents,
+    theta_r: float, theta_r_rate: float, is_leader: np.ndarray, v_r: float, p: LawParams,
+    *, nb_offset: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> Commands:
     """Both laws for M robots from their own states, their neighbours' edges and their sensed obstacle agents.
 
@@ -365,9 +356,11 @@ def commands(
         # Nobody senses an obstacle (the common case): the general branch below with every
         # obstacle sum empty, to the bit (+0.0 turns a -0.0 into +0.0 as adding the empty sum does).
         sensing = np.zeros(m, dtype=bool)
-        u = np.where(is_leader, leader_law(v, v_r, p), u + 0.0)
+        u = np.where(is_leader, leader_law(v, v_r, p), u + 0.0) if np.count_nonzero(is_leader) else u + 0.0
         tau = heading_law(theta, w, owner, theta_nb, theta_r, theta_r_rate, 0.0, p)
-        return Commands(u, tau, sensing, np.full(m, float(theta_r)))
+        ref = np.empty(m)
+        ref.fill(theta_r)  # np.full's numbers without its Python wrapper
+        return Commands(u, tau, sensing, ref)
     u_obs = speed_law(theta, v, q, beta_owner, beta.q, beta.v, p, repulsive_only=True)
     n_obs = np.bincount(beta_owner, minlength=m)
     sensing = n_obs > 0

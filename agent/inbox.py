@@ -36,17 +36,20 @@ class Screen:
         self.odoms = Tracks(ar.v_max, ar.w_max)
 
     def state(self, msg: protocol.RobotState) -> bool:
-        return self._check(msg, self.states, "state")
+        try:  # (each state of every neighbour comes through here: no call more than needed)
+            self.plausible.kinematics(msg)
+            self.states.check(msg)
+        except ProtocolError as exc:
+            self.drops.count(f"state_{exc.reason}", str(exc), sender=msg.id)
+            return False
+        return True
 
     def odom(self, msg: protocol.Odometry) -> bool:
-        return self._check(msg, self.odoms, "odom")
-
-    def _check(self, msg: protocol.RobotState | protocol.Odometry, tracks: Tracks, kind: str) -> bool:
         try:
             self.plausible.kinematics(msg)
-            tracks.check(msg)
+            self.odoms.check(msg)
         except ProtocolError as exc:
-            self.drops.count(f"{kind}_{exc.reason}", str(exc), sender=msg.id)
+            self.drops.count(f"odom_{exc.reason}", str(exc), sender=msg.id)
             return False
         return True
 
@@ -95,8 +98,10 @@ class LockstepInbox:
             return False
         if delivered and not self.screen.state(msg):
             return False
-        held = self.by_tick.setdefault(msg.tick, {})
-        if msg.id in held:  # one robot has one state per tick: a different one is a second sender
+        held = self.by_tick.get(msg.tick)
+        if held is None:
+            held = self.by_tick[msg.tick] = {}
+        elif msg.id in held:  # one robot has one state per tick: a different one is a second sender
             old = held[msg.id]
             if old is not None and _kinematics(old) != _kinematics(msg):
                 self.drops.count("state_two_senders", f"robot {msg.id} tick {msg.tick}: two different states", sender=msg.id)
@@ -128,7 +133,8 @@ class LockstepInbox:
 
     def heard(self, tick: int, senders: set[int]) -> bool:
         """Has a state (or its loss) of ``tick`` come in from every one of ``senders``?"""
-        return senders <= self.by_tick.get(tick, {}).keys() | self.radio_has.get(tick, set())
+        held = self.by_tick.get(tick, {}).keys()
+        return senders <= held or senders <= held | self.radio_has.get(tick, set())  # (the first: no set built)
 
     def missing(self, tick: int, senders: set[int]) -> list[int]:
         return sorted(senders - self.by_tick.get(tick, {}).keys() - self.radio_has.get(tick, set()))
@@ -139,15 +145,18 @@ class LockstepInbox:
         for t in [t for t in self.by_tick if t < k]:
             stale = self.by_tick.pop(t)
             self.drops.count("state_stale", f"{len(stale)} states of tick {t} at tick {k}", len(stale))
-        for t in [t for t in self.radio_has if t < k]:
-            del self.radio_has[t]
-        late, self.late = self.late, {}
-        for j, s in late.items():
-            if held.get(j) is None and s.tick > self.used.get(j, -1):
-                held[j] = s
+        if self.radio_has:
+            for t in [t for t in self.radio_has if t < k]:
+                del self.radio_has[t]
+        if self.late:
+            late, self.late = self.late, {}
+            for j, s in late.items():
+                if held.get(j) is None and s.tick > self.used.get(j, -1):
+                    held[j] = s
         out = [s for s in held.values() if s is not None]
+        used = self.used
         for s in out:
-            self.used[s.id] = s.tick
+            used[s.id] = s.tick
         return out
 
 

@@ -62,7 +62,9 @@ def propagate(x: np.ndarray, y: np.ndarray, theta: np.ndarray, v: np.ndarray, w:
     """
     x, y, theta, v, w, dt = (np.asarray(a, dtype=float) for a in (x, y, theta, v, w, dt))
     h = 0.5 * w * dt
-    sinc = np.divide(np.sin(h), h, out=np.ones(np.broadcast(h).shape), where=h != 0.0)
+    one = np.empty(h.shape)  # (np.ones' numbers without its Python wrapper; h is an array or a numpy scalar)
+    one.fill(1.0)
+    sinc = np.divide(np.sin(h), h, out=one, where=h != 0.0)
     chord = v * dt * sinc
     mid = theta + h
     return x + chord * np.cos(mid), y + chord * np.sin(mid), theta + w * dt
@@ -181,14 +183,19 @@ class RobustMemory:
         and ``sent_ns`` stay the source's, so ``Decision.neighbour_ticks`` still says how old
         the information was. A state of ``now_ns`` itself is returned as it is (the same object).
         """
-        used = [self.held[j] for j in sorted(self.held) if abs(now_ns - self.held[j].t_ns) <= self.ttl_ns]
+        held, ttl = self.held, self.ttl_ns
+        used = [s for s in (held[j] for j in sorted(held)) if abs(now_ns - s.t_ns) <= ttl]
         moving = [s for s in used if s.t_ns != now_ns]
         if not moving:
             return used
         # Rows of one quantity, contiguous: numpy's sin/cos then take the loop world.sim's (N,) arrays take.
         a = np.array([(s.x, s.y, s.theta, s.v, s.w, (now_ns - s.t_ns) * 1e-9) for s in moving], dtype=float).T.copy()
-        x, y, th = propagate(a[0], a[1], a[2], a[3], a[4], a[5])
-        new = {s.id: msgspec.structs.replace(s, x=float(x[i]), y=float(y[i]), theta=float(th[i]), t_ns=now_ns) for i, s in enumerate(moving)}
+        x, y, th = (c.tolist() for c in propagate(a[0], a[1], a[2], a[3], a[4], a[5]))
+        replace = msgspec.structs.replace
+        moved = [replace(s, x=x[i], y=y[i], theta=th[i], t_ns=now_ns) for i, s in enumerate(moving)]
+        if len(moved) == len(used):  # lockstep: every state is of the tick before
+            return moved
+        new = {s.id: m for s, m in zip(moving, moved)}
         return [new.get(s.id, s) for s in used]
 
     def clamp(self, u: float, tau: float, theta_r_ddot: float = 0.0) -> Clamped:

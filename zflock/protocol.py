@@ -20,7 +20,7 @@ with its previous state, tick windows) is ``zflock.nodes.plausibility``, which n
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal, NoReturn, Union
 
 import msgspec
 from msgspec import Meta, Struct
@@ -217,14 +217,24 @@ def decode(dec: msgspec.json.Decoder, payload: bytes | bytearray | memoryview, *
         raise ProtocolError(f"{reason}: {exc}", reason) from None
     except msgspec.DecodeError as exc:
         raise ProtocolError(f"malformed: {exc}", "malformed") from None
-    if msg.run != run:
-        raise ProtocolError(f"wrong run {msg.run!r} (this run is {run!r})", "wrong_run")
+    _check_run(msg, run)
     # JSON cannot carry inf or NaN (msgspec refuses the literals as malformed, 1e999 as out of
     # range above), so only other decoders (msgpack) pay for the per-field check.
     if not isinstance(dec, msgspec.json.Decoder):
         for name in _FLOAT_FIELDS[type(msg)]:
             if not math.isfinite(getattr(msg, name)):
                 raise ProtocolError(f"non-finite {type(msg).__name__}.{name}", "non_finite")
+    _check_ids(msg, robots)
+    return msg
+
+
+def _check_run(msg: Message, run: str) -> None:
+    if msg.run != run:
+        raise ProtocolError(f"wrong run {msg.run!r} (this run is {run!r})", "wrong_run")
+
+
+def _check_ids(msg: Message, robots: int | None) -> None:
+    """``decode``'s last checks: the message's robot id below ``robots``, and its type's own."""
     if robots is not None:
         rid = getattr(msg, "id", None)
         if rid is not None and rid >= robots:
@@ -232,7 +242,6 @@ def decode(dec: msgspec.json.Decoder, payload: bytes | bytearray | memoryview, *
     check = _CHECKS.get(type(msg))
     if check is not None:
         check(msg)
-    return msg
 
 
 def _check_cmd(msg: Command) -> None:
@@ -269,6 +278,7 @@ _CHECKS = {Command: _check_cmd, Graph: _check_graph, RxLog: _check_rx, Projectio
 
 BASE_PAYLOAD = 64 * 1024  # every message's fixed part fits many times over
 MAX_GRAPH_PAYLOAD = 256 << 20
+KEY_CACHE = 4096  # Intake: parsed keys kept
 
 
 def payload_limit(kind: str, robots: int | None, obstacles: int = 0) -> int:
@@ -303,28 +313,60 @@ class Intake:
         self.robots = robots
         self._decoders = {kind: decoder(t) for kind, t in KIND_TYPES.items()}
         self.limits = {kind: payload_limit(kind, robots, obstacles) for kind in KIND_TYPES}
+        # Per kind what take needs, in one lookup: decoder, payload limit, whether its type has an id, its own check.
+        self._kinds = {
+            kind: (self._decoders[kind], self.limits[kind], "id" in t.__struct_fields__, _CHECKS.get(t)) for kind, t in KIND_TYPES.items()
+        }
+        # Keys seen, parsed and of this run (a robot hears the same few dozen keys tick after tick);
+        # bounded: a flood of distinct keys only empties it now and then.
+        self._keys: dict[str, keys.KeyInfo] = {}
 
-    def take(self, key: str, payload: bytes | bytearray | memoryview) -> Message:
+    def _key(self, key: str) -> keys.KeyInfo:
         try:
             info = keys.parse(key)
         except ValueError as exc:
             raise ProtocolError(str(exc)[:200], "bad_key") from None
         if info.run != self.run:
             raise ProtocolError(f"key {key[:200]!r} is not of run {self.run!r}", "wrong_run")
-        if len(payload) > self.limits[info.kind]:
-            raise ProtocolError(f"{key}: {len(payload)} B, a {info.kind} message is at most {self.limits[info.kind]} B", "too_large")
-        dec = self._decoders[info.kind]
+        if len(self._keys) >= KEY_CACHE:
+            self._keys.clear()
+        self._keys[key] = info
+        return info
+
+    def take(self, key: str, payload: bytes | bytearray | memoryview) -> Message:
+        info = self._keys.get(key) or self._key(key)
+        kind = info.kind
+        dec, limit, has_id, check = self._kinds[kind]
+        if len(payload) > limit:
+            raise ProtocolError(f"{key}: {len(payload)} B, a {kind} message is at most {limit} B", "too_large")
         try:
-            msg = decode(dec, payload, run=self.run, robots=self.robots)
-        except ProtocolError as exc:
-            if exc.reason == "invalid" and _tag(payload) not in (None, KIND_TYPES[info.kind].__struct_config__.tag):
-                raise ProtocolError(f"{key}: a {_tag(payload)!r} message on a {info.kind} key", "wrong_type") from None
-            raise
+            msg = dec.decode(payload)
+        except (msgspec.ValidationError, msgspec.DecodeError):
+            msg = None
+        if msg is None:
+            self._refuse(key, kind, payload)
+        # decode's checks, in its order (its decoders are JSON ones: no inf or NaN to look for)
+        if msg.run != self.run:
+            _check_run(msg, self.run)
+        if has_id and self.robots is not None and msg.id >= self.robots:
+            _check_ids(msg, self.robots)
+        if check is not None:
+            check(msg)
         if info.robot is not None and msg.id != info.robot:
             raise ProtocolError(f"{key} carries robot id {msg.id}", "id_mismatch")
         if info.node is not None and msg.node != info.node:
             raise ProtocolError(f"{key} carries node {msg.node!r}", "id_mismatch")
         return msg
+
+    def _refuse(self, key: str, kind: str, payload: bytes | bytearray | memoryview) -> NoReturn:
+        """Why ``payload`` failed to decode: ``decode``'s reason, or ``wrong_type``."""
+        try:
+            decode(self._decoders[kind], payload, run=self.run, robots=self.robots)
+        except ProtocolError as exc:
+            if exc.reason == "invalid" and _tag(payload) not in (None, KIND_TYPES[kind].__struct_config__.tag):
+                raise ProtocolError(f"{key}: a {_tag(payload)!r} message on a {kind} key", "wrong_type") from None
+            raise
+        raise ProtocolError(f"{key}: undecodable", "malformed")  # not reached: it failed to decode once
 
 
 _tag_decoder = msgspec.json.Decoder(dict[str, object])
