@@ -36,20 +36,17 @@ class Screen:
         self.odoms = Tracks(ar.v_max, ar.w_max)
 
     def state(self, msg: protocol.RobotState) -> bool:
-        try:  # (each state of every neighbour comes through here: no call more than needed)
-            self.plausible.kinematics(msg)
-            self.states.check(msg)
-        except ProtocolError as exc:
-            self.drops.count(f"state_{exc.reason}", str(exc), sender=msg.id)
-            return False
-        return True
+        return self._check(msg, self.states, "state")
 
     def odom(self, msg: protocol.Odometry) -> bool:
+        return self._check(msg, self.odoms, "odom")
+
+    def _check(self, msg: protocol.RobotState | protocol.Odometry, tracks: Tracks, kind: str) -> bool:
         try:
             self.plausible.kinematics(msg)
-            self.odoms.check(msg)
+            tracks.check(msg)
         except ProtocolError as exc:
-            self.drops.count(f"odom_{exc.reason}", str(exc), sender=msg.id)
+            self.drops.count(f"{kind}_{exc.reason}", str(exc), sender=msg.id)
             return False
         return True
 

@@ -76,10 +76,13 @@ LEVELS = [
 ]
 
 
-def _row(study: str, controller: str, level: Level) -> dict:
+def _study(study: str, controller: str) -> Scenario:
     scn = load_scenario(study)
-    scn = msgspec.structs.replace(scn, controller=msgspec.structs.replace(scn.controller, kind=controller))
-    scn = level.scenario(scn)
+    return msgspec.structs.replace(scn, controller=msgspec.structs.replace(scn.controller, kind=controller))
+
+
+def _row(study: str, controller: str, level: Level) -> dict:
+    scn = level.scenario(_study(study, controller))
     from zflock.world.sim import simulate  # in the worker: numpy and the laws load there
 
     t0 = time.perf_counter()
@@ -95,8 +98,7 @@ def _row(study: str, controller: str, level: Level) -> dict:
 def _process_row(study: str, controller: str, level) -> dict:
     from zflock.tools import faults_real
 
-    scn = load_scenario(study)
-    scn = msgspec.structs.replace(scn, controller=msgspec.structs.replace(scn.controller, kind=controller))
+    scn = _study(study, controller)
     got = faults_real.run_row(scn, level)
     if "error" in got:  # the row says so; the campaign goes on
         return {"study": study, "controller": controller, "level": level.name, "settings": "", "r0": scn.params.r0,
