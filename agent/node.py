@@ -93,6 +93,8 @@ class Robot:
         self.state_pub: zenoh.Publisher | None = None
         self.state_cell: keys.Cell | None = None
         self.waker = Waker(session, keys.odom(run, rid))
+        self.tick = 0  # before the status callback below can read it
+        self.t_ns = 0
         self.status_intake = protocol.Intake(run)  # the status callback's own: it runs on a Zenoh thread
         self.status_sub = session.declare_subscriber(keys.status(run), self.drops.guard(self._on_status, "status"))
         self.world_alive = session.liveliness().declare_subscriber(
@@ -102,8 +104,6 @@ class Robot:
         # Lockstep: whose tick k-1 state the next command waits for; the first (tick 0) waits for
         # the tick-0 states of its G(0) neighbours, which X_0 tells.
         self.expected: set[int] = initial_neighbours_of(scn, initial_state(scn), rid) if not self.realtime else set()
-        self.tick = 0
-        self.t_ns = 0
         self.odom_at: float | None = None  # monotonic time of the last odometry taken
         # Realtime: no odometry for the stale window [wall s] and we brake (the world refuses our
         # commands by then anyway); for silent_s and the world counts as lost (lockstep: past the
