@@ -3,9 +3,10 @@
 Both timing modes loop: receive (``Intake``) -> inbox (``agent.inbox``) -> brain (``Brain.decide``,
 the pure laws) -> publish. In: its ``odom`` (true state from the world), its ``beta`` (obstacle
 agents, sent just before the odometry), the ``state`` keys of the grid cells around it, the
-world's ``status``. Out: its ``state`` (on its cell's key), ``cmd``, ``rx`` (the states it took in
-per tick), ``health``; liveliness token ``alive/robot/<id>``. Without a SCENARIO file it asks the
-world for the scenario and its start (``zflock.nodes.spec``): it needs nothing but the endpoint.
+world's ``status``. Out: its ``state`` (on its cell's key), ``cmd`` (with the states it took in
+since the last one, ``Command.rx_*``), ``health``; liveliness token ``alive/robot/<id>``. Without
+a SCENARIO file it asks the world for the scenario and its start (``zflock.nodes.spec``): it needs
+nothing but the endpoint.
 
 Its inputs — subscriptions limited to communication range, intake, inbox — are ``agent.receive``.
 Timing (ARCHITECTURE.md, "Information model"): in lockstep, on odometry tick k the robot
@@ -88,7 +89,6 @@ class Robot:
         self.congestion = tick_congestion(rt.mode)
         remote = zenoh.Locality.REMOTE
         self.cmd_pub = session.declare_publisher(keys.cmd(run, rid), congestion_control=self.congestion, allowed_destination=remote)
-        self.rx_pub = session.declare_publisher(keys.rx(run, rid), congestion_control=self.congestion, allowed_destination=remote)
         self.health_pub = session.declare_publisher(keys.health(run, f"robot{rid}"), allowed_destination=remote)
         self.state_pub: zenoh.Publisher | None = None
         self.state_cell: keys.Cell | None = None
@@ -204,19 +204,16 @@ class Robot:
         compute = time.perf_counter_ns() - t0
         if d.clamped:  # the robust controller cut a command to the theorem's bounds (agent/robust.py)
             self.counters["clamped"] = self.counters.get("clamped", 0) + 1
-        run, rid, k, t_ns = self.run, self.id, odom.tick, odom.t_ns
+        senders, ticks, ages = self.recv.rx.flush()
         payload = protocol.encode(
             protocol.Command(
-                run=run, tick=k, t_ns=t_ns, id=rid, u=d.u, tau=d.tau, neighbours=d.neighbours, neighbour_ticks=d.neighbour_ticks,
-                obstacles=d.obstacles, theta_ref=d.theta_ref, compute_ns=compute, sent_ns=time.time_ns(), seq=seq,
+                run=self.run, tick=odom.tick, t_ns=odom.t_ns, id=self.id, u=d.u, tau=d.tau, neighbours=d.neighbours,
+                neighbour_ticks=d.neighbour_ticks, obstacles=d.obstacles, theta_ref=d.theta_ref, compute_ns=compute,
+                sent_ns=time.time_ns(), seq=seq, rx_senders=senders, rx_sender_ticks=ticks, rx_age_ns=ages,
             )
         )
         self.cmd_pub.put(payload)
         self.last_cmd.keep(odom, payload)
-        senders, ticks, ages = self.recv.rx.flush()
-        self.rx_pub.put(
-            protocol.encode(protocol.RxLog(run=run, tick=k, t_ns=t_ns, id=rid, senders=senders, sender_ticks=ticks, age_ns=ages))
-        )
         self.counters["states_rx"] += len(senders)
         self.counters["ticks"] += 1
 

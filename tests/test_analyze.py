@@ -89,8 +89,12 @@ class Emulated(msgspec.Struct):
     expected: set  # deliveries due: receiver within R at the sender's tick and still computing after it
 
 
-def emulate(scn, path: Path, *, run: str = "lock", loss: float = 0.0, seed: int = 0, dead: tuple[int, int] | None = None, skip_odd: bool = False) -> Emulated:
-    """A lockstep run of real Brains recorded as the runtime does (odom, state, rx, cmd, graph); GoalTracker fed in memory.
+def emulate(scn, path: Path, *, run: str = "lock", loss: float = 0.0, seed: int = 0, dead: tuple[int, int] | None = None, skip_odd: bool = False,
+            rx_log: str = "cmd") -> Emulated:
+    """A lockstep run of real Brains recorded as the runtime does (odom, state, cmd with its rx lists, graph); GoalTracker fed in memory.
+
+    rx_log: "cmd" (the robots' own), "rx" (older recordings: a separate RxLog message), or
+    "resent" (in the command, every command recorded twice, as after a restarted world).
 
     loss: each state delivery is lost with this probability (seeded). dead = (robot, tick): the
     robot stops from that tick (no odometry, state, rx or command). skip_odd: odd robots compute
@@ -142,13 +146,17 @@ def emulate(scn, path: Path, *, run: str = "lock", loss: float = 0.0, seed: int 
                 got, pending[i] = pending[i], []
                 deliveries += len(got)
                 computed_at[i].add(k)
-                rec.write(keys.rx(run, i), protocol.RxLog(run=run, tick=k, t_ns=t_ns, id=i, senders=[g.id for g in got],
-                                                          sender_ticks=[g.tick for g in got], age_ns=[int(rng.integers(10_000, 900_000)) for _ in got]))
+                rx = {"senders": [g.id for g in got], "sender_ticks": [g.tick for g in got], "age_ns": [int(rng.integers(10_000, 900_000)) for _ in got]}
+                if rx_log == "rx":
+                    rec.write(keys.rx(run, i), protocol.RxLog(run=run, tick=k, t_ns=t_ns, id=i, **rx))
                 d = brains[i].decide(od, list({g.id: g for g in got}.values()), [])  # the latest state per neighbour
                 u_hold[i], tau_hold[i], nbs_hold[i] = d.u, d.tau, d.neighbours
                 staleness += [k - t for t in d.neighbour_ticks]
-                rec.write(keys.cmd(run, i), protocol.Command(run=run, tick=k, t_ns=t_ns, id=i, u=d.u, tau=d.tau, neighbours=d.neighbours,
-                                                             neighbour_ticks=d.neighbour_ticks, seq=k))
+                in_cmd = {} if rx_log == "rx" else {f"rx_{k_}": v for k_, v in rx.items()}
+                cmd = protocol.Command(run=run, tick=k, t_ns=t_ns, id=i, u=d.u, tau=d.tau, neighbours=d.neighbours,
+                                       neighbour_ticks=d.neighbour_ticks, seq=k, **in_cmd)
+                for _ in range(2 if rx_log == "resent" else 1):
+                    rec.write(keys.cmd(run, i), cmd)
             ids = np.flatnonzero(alive)
             src = [i for i in ids.tolist() for j in nbs_hold[i] if alive[j]]
             dst = [j for i in ids.tolist() for j in nbs_hold[i] if alive[j]]
@@ -171,14 +179,17 @@ def emulate(scn, path: Path, *, run: str = "lock", loss: float = 0.0, seed: int 
     return Emulated(tracker.result(), sent, deliveries, staleness, dropped, expected)
 
 
-@pytest.mark.parametrize("dead,skip_odd", [(None, False), ((4, 90), False), (None, True)])
-def test_lockstep_recording_goals_and_exact_loss_counts(tmp_path, dead, skip_odd):
+@pytest.mark.parametrize(
+    "dead,skip_odd,rx_log", [(None, False, "cmd"), ((4, 90), False, "cmd"), (None, True, "cmd"), (None, False, "rx"), ((4, 90), True, "resent")]
+)
+def test_lockstep_recording_goals_and_exact_loss_counts(tmp_path, dead, skip_odd, rx_log):
+    """Kills: rx lists of a resent command counted twice, an older file's RxLog no longer read."""
     scn = load_scenario("paper-free", seed=2, robots=7)
     scn = msgspec.structs.replace(scn, timing=Timing(dt=0.01, duration=1.5))
     path = tmp_path / "lock.mcap"
-    em = emulate(scn, path, loss=0.05, seed=11, dead=dead, skip_odd=skip_odd)
+    em = emulate(scn, path, loss=0.05, seed=11, dead=dead, skip_odd=skip_odd, rx_log=rx_log)
     a = analyze.analyze(path)
-    case = f"N=7 loss=0.05 seed=11 dead={dead} skip_odd={skip_odd}"
+    case = f"N=7 loss=0.05 seed=11 dead={dead} skip_odd={skip_odd} rx_log={rx_log}"
     assert a.goals == em.goals, f"{case}: analyze {a.goals} != in-memory {em.goals}"
     c = a.comm
     lost = em.dropped & em.expected

@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import msgspec
 import numpy as np
@@ -96,3 +97,49 @@ def test_a_radio_partition_scenario_round_trips_and_is_checked_against_the_flock
     assert parse_scenario(to_toml(scn)) == scn and scn.faults.partitions[0].window_ns() == (3_000_000_000, 7_000_000_000)
     with pytest.raises(ScenarioError, match="partitions"):
         with_faults(load_scenario("paper-free"), ["partitions=[{robots=[99], start_s=0.0, duration_s=1.0}]"])
+
+
+def _descendants(pid: int) -> set[int]:
+    from zflock.tools.faults_real import _children
+
+    found, todo = set(), [pid]
+    while todo:
+        kids = {c for c, _ in _children(todo.pop())}
+        todo.extend(kids - found)
+        found |= kids
+    return found
+
+
+def test_a_sigterm_to_zflock_faults_ends_its_distributed_run_and_prints_the_rows_so_far(tmp_path):
+    """SIGTERM in the middle of a process row: the campaign stops that row's ``zflock run`` and
+    every node under it, says how far it got, and exits 130. Kills: the default SIGTERM (the
+    campaign dies at once and leaves 18 processes flying), an interrupt that waits for the row."""
+    import os
+    import signal
+    import subprocess
+
+    from helpers import CLI, until
+
+    argv = [*CLI, "faults", "--processes", "--studies", "paper-free", "--controllers", "plain", "--levels", "recorder"]
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path, text=True)
+    nodes: set[int] = set()
+    try:
+        # the row's robots are up: 15 agents (and world, recorder, router) under the campaign
+        nodes = until(lambda: d if len(d := _descendants(p.pid)) >= 19 else None, 120, "the row's nodes", interval_s=0.2)
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=90)
+    finally:
+        for pid in (p.pid, *nodes):  # a failing campaign must not leave its run flying after the test
+            if _running(pid):
+                os.kill(pid, signal.SIGKILL)
+        p.wait()
+    assert p.returncode == 130, (argv, p.returncode, err[-2000:])
+    assert "interrupted after 0 of 1 rows" in err and "interrupted" in out, (out[-1000:], err[-1000:])
+    until(lambda: not any(_running(n) for n in nodes), 30, f"the row's nodes {sorted(nodes)} to end")
+
+
+def _running(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False

@@ -93,7 +93,7 @@ def test_a_sim_recording_reads_and_validates_in_foxglove_s_own_tools(node, tmp_p
 
 
 def test_a_distributed_recording_reads_validates_and_keeps_log_time_order(node, tmp_path):
-    """A real ``zflock run`` (router, world, recorder, robots as processes): rx and health in order too."""
+    """A real ``zflock run`` (router, world, recorder, robots as processes): commands and health in order too."""
     r = subprocess.run([*CLI, "run", "paper-free", "--duration", "3", "--out", str(tmp_path), "--json"],
                        capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -101,7 +101,7 @@ def test_a_distributed_recording_reads_validates_and_keeps_log_time_order(node, 
     rc, report = check(node, path)
     assert rc == 0 and not report["errors"], f"{path}: {report['errors']}"
     leaves = {c["topic"].split("/", 2)[2] for c in report["channels"]}
-    assert {"robot/*/rx", "health/*", "viz/scene", "state/*/*/*"} <= leaves, leaves
+    assert {"robot/*/cmd", "health/*", "viz/scene", "state/*/*/*"} <= leaves, leaves
 
 
 # --------------------------------------------------------------------------- the checks bite

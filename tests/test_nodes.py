@@ -132,7 +132,6 @@ def test_lockstep_robot_uses_exactly_the_previous_ticks_states(peers):
     st = initial_state(scn)
     robot, _drops = _robot(a, scn)
     cmds = b.declare_subscriber(keys.cmd(RUN, 0), zenoh.handlers.FifoChannel(64))
-    rxs = b.declare_subscriber(keys.rx(RUN, 0), zenoh.handlers.FifoChannel(64))
     senders = [1, 2, 3, 4, 5]
 
     def put_states(tick: int) -> None:
@@ -152,8 +151,8 @@ def test_lockstep_robot_uses_exactly_the_previous_ticks_states(peers):
     assert (cmd.u, cmd.tau, cmd.neighbours) == (expected.u, expected.tau, expected.neighbours), (cmd, expected)
     assert set(cmd.neighbour_ticks) <= {0}, f"tick-1 command used states of ticks {cmd.neighbour_ticks}"
     assert cmd.neighbours, "robots 1..5 are within range of robot 0 on the paper's circles"
-    rx = _recv(rxs)
-    assert set(rx.senders) == set(senders) and set(rx.sender_ticks) == {0, 1}, rx
+    assert set(cmd.rx_senders) == set(senders) and set(cmd.rx_sender_ticks) == {0, 1}, cmd
+    assert len(cmd.rx_age_ns) == len(cmd.rx_senders) and min(cmd.rx_age_ns) >= 0, cmd
     assert robot.inbox.by_tick.get(1), "the early tick-1 states must be kept for tick 2"
 
 

@@ -69,6 +69,9 @@ HOSTILE = {
     "cmd length mismatch": protocol.encode(
         protocol.Command(run=RUN, tick=1, t_ns=1, id=0, u=0, tau=0, neighbours=[1, 2], neighbour_ticks=[0])
     ),
+    "cmd rx length mismatch": protocol.encode(
+        protocol.Command(run=RUN, tick=1, t_ns=1, id=0, u=0, tau=0, rx_senders=[1, 2], rx_sender_ticks=[0, 0], rx_age_ns=[5])
+    ),
     "graph length mismatch": protocol.encode(protocol.Graph(run=RUN, tick=1, t_ns=1, src=[1, 2], dst=[0])),
     "rx length mismatch": protocol.encode(protocol.RxLog(run=RUN, tick=1, t_ns=1, id=0, senders=[1], sender_ticks=[], age_ns=[])),
     "beta non-finite": protocol.encode(SAMPLES[2]).replace(b'"theta_dot":7', b'"theta_dot":-1e999'),
@@ -127,8 +130,10 @@ MESSAGES = {
                       beta_count=st.integers(0, 1000)),
     "state": st.builds(lambda **k: protocol.RobotState(**_head(**k)), **_kin, sent_ns=_nanos),
     "beta": st.builds(lambda **k: protocol.ProjectionAgents(**_head(**k)), tick=_ticks, t_ns=_nanos, id=_ids, agents=st.lists(_agent, min_size=1, max_size=3)),
-    "cmd": st.builds(lambda ls, **k: protocol.Command(**_head(**k), neighbours=ls[0], neighbour_ticks=ls[1]), tick=_ticks, t_ns=_nanos, id=_ids,
-                     u=_fl, tau=_fl, ls=_lists(2, _ids, _ticks), obstacles=st.lists(st.integers(0, 9), max_size=2), theta_ref=_fl, seq=_ticks),
+    "cmd": st.builds(lambda ls, rx, **k: protocol.Command(**_head(**k), neighbours=ls[0], neighbour_ticks=ls[1], rx_senders=rx[0],
+                                                          rx_sender_ticks=rx[1], rx_age_ns=rx[2]), tick=_ticks, t_ns=_nanos, id=_ids,
+                     u=_fl, tau=_fl, ls=_lists(2, _ids, _ticks), rx=_lists(3, _ids, _ticks, _nanos), obstacles=st.lists(st.integers(0, 9), max_size=2),
+                     theta_ref=_fl, seq=_ticks),
     "rx": st.builds(lambda ls, **k: protocol.RxLog(**_head(**k), senders=ls[0], sender_ticks=ls[1], age_ns=ls[2]), tick=_ticks, t_ns=_nanos, id=_ids,
                     ls=_lists(3, _ids, _ticks, _nanos)),
     "graph": st.builds(lambda ls, **k: protocol.Graph(**_head(**k), src=ls[0], dst=ls[1]), tick=_ticks, t_ns=_nanos, ls=_lists(2, _ids, _ids)),
@@ -210,6 +215,8 @@ BREAKERS = {
     "beta_count beyond 1000": (("odom",), _set("beta_count", 1001), "invalid"),
     "cmd neighbours longer": (("cmd",), _lengthen("neighbours"), "inconsistent"),
     "cmd neighbour_ticks longer": (("cmd",), _lengthen("neighbour_ticks"), "inconsistent"),
+    "cmd rx_senders longer": (("cmd",), _lengthen("rx_senders"), "inconsistent"),
+    "cmd rx_age_ns longer": (("cmd",), _lengthen("rx_age_ns"), "inconsistent"),
     "rx senders longer": (("rx",), _lengthen("senders"), "inconsistent"),
     "rx sender_ticks longer": (("rx",), _lengthen("sender_ticks"), "inconsistent"),
     "rx age_ns longer": (("rx",), _lengthen("age_ns"), "inconsistent"),

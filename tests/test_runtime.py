@@ -258,7 +258,7 @@ def test_realtime_oversubscribed_machine_keeps_the_worlds_link(tmp_path):
 
 def test_states_come_only_from_the_cells_around_a_robot(tmp_path):
     """Three groups of three robots 40 m apart (R + margin = 10 m): each robot receives its group's
-    states and never one from another group -- the RxLog lists every state message taken in."""
+    states and never one from another group -- a command's rx lists name every state message taken in."""
     groups = [[(gx + dx, dy) for dx, dy in ((0.0, 0.0), (4.0, 0.0), (2.0, 3.5))] for gx in (0.0, 40.0, 80.0)]
     starts = [RobotStart(x=x, y=y, theta=0.3, v=0.2) for grp in groups for x, y in grp]
     scn = msgspec.structs.replace(load_scenario("paper-free"), init=ExplicitLayout(robot=starts), name="groups")
@@ -266,12 +266,12 @@ def test_states_come_only_from_the_cells_around_a_robot(tmp_path):
     _g, run = zflock_run(path, tmp_path / "out")
     group_of = {i: i // 3 for i in range(9)}
     ticks = load_scenario(path).ticks
-    rx = messages(run / "run.mcap", keys.rx("RUN", 0))
+    rx = messages(run / "run.mcap", keys.cmd("RUN", 0))
     got: dict[int, int] = {i: 0 for i in range(9)}
     for m in rx:
-        far = [s for s in m.senders if group_of[s] != group_of[m.id]]
+        far = [s for s in m.rx_senders if group_of[s] != group_of[m.id]]
         assert not far, f"robot {m.id} (group {group_of[m.id]}) received states of far robots {far} at tick {m.tick}"
-        got[m.id] += len(m.senders)
+        got[m.id] += len(m.rx_senders)
     for i, n in got.items():
         assert n >= 2 * (ticks - 1), f"robot {i} received {n} states of its 2 group mates in {ticks} ticks"
 
@@ -483,13 +483,12 @@ def test_robots_resubscribe_as_they_move_and_keep_their_neighbours(tmp_path):
     resubs = {n: c["resubscriptions"] for n, c in g["health"].items() if n.startswith("robot")}
     assert all(v >= 20 for v in resubs.values()), f"~6 m at one re-subscription per 0.25 m: {resubs}"
     ticks = load_scenario(path).ticks
-    rx = messages(run / "run.mcap", keys.rx("RUN", 0))
-    got = {i: sorted(t for m in rx if m.id == i for t in m.sender_ticks) for i in (0, 1)}
+    cmds = messages(run / "run.mcap", keys.cmd("RUN", 0))
+    got = {i: sorted(t for m in cmds if m.id == i for t in m.rx_sender_ticks) for i in (0, 1)}
     # every state of ticks 0..K-2 (the last may arrive too), each once: nothing lost while cells changed
     missing = {i: sorted(set(range(ticks - 1)) - set(v))[:5] for i, v in got.items()}
     assert not any(missing.values()) and all(len(v) == len(set(v)) for v in got.values()), (
         f"states received per robot {({i: len(v) for i, v in got.items()})}, missing {missing}")
-    cmds = messages(run / "run.mcap", keys.cmd("RUN", 0))
     alone = [(c.id, c.tick) for c in cmds if c.tick >= 1 and c.neighbours != [1 - c.id]]
     assert not alone, f"(robot, tick) that commanded without the other robot: {alone[:10]}"
     check_equals_sim(load_scenario(path), [run], "two movers, 3 s")

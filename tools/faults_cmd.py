@@ -22,6 +22,7 @@ import concurrent.futures
 import datetime
 import json
 import os
+import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -214,24 +215,42 @@ def run(args: argparse.Namespace) -> int:
         raise ScenarioError(f"--processes: the network partition rows {why}; leave them out with --levels")
     jobs = [(s, c, lv) for s in studies for lv in levels for c in controllers]
     t0 = time.perf_counter()
-    rows = []
-    if args.processes:  # one at a time: each is a whole distributed run on this machine
-        for k, job in enumerate(jobs, 1):
-            rows.append(_process_row(*job))
-            if args.json:  # after every row: hours of runs are not lost to a late failure
-                args.json.write_text(json.dumps(rows, indent=1) + "\n")
-            print(f"zflock faults: {k}/{len(jobs)} {rows[-1]['study']} {rows[-1]['controller']} {rows[-1]['level']} ({rows[-1]['wall_s']} s)", file=sys.stderr)
-    else:
-        with concurrent.futures.ProcessPoolExecutor(max_workers=min(args.jobs, len(jobs))) as pool:
-            futures = [pool.submit(_row, *j) for j in jobs]
-            for k, fut in enumerate(futures, 1):
-                rows.append(fut.result())
-                print(f"zflock faults: {k}/{len(jobs)} {rows[-1]['study']} {rows[-1]['controller']} {rows[-1]['level']}", file=sys.stderr)
+    rows: list[dict] = []
+    # SIGTERM as Ctrl-C: the row's finally stops its distributed run and removes its namespaces
+    # (a plain SIGTERM would leave 18 processes running), and the rows so far are still printed.
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    interrupted = False
+    try:
+        if args.processes:  # one at a time: each is a whole distributed run on this machine
+            for k, job in enumerate(jobs, 1):
+                rows.append(_process_row(*job))
+                if args.json:  # after every row: hours of runs are not lost to a late failure
+                    args.json.write_text(json.dumps(rows, indent=1) + "\n")
+                row = rows[-1]
+                print(f"zflock faults: {k}/{len(jobs)} {row['study']} {row['controller']} {row['level']} ({row['wall_s']} s)", file=sys.stderr)
+        else:
+            pool = concurrent.futures.ProcessPoolExecutor(max_workers=min(args.jobs, len(jobs)))
+            try:
+                futures = [pool.submit(_row, *j) for j in jobs]
+                for k, fut in enumerate(futures, 1):
+                    rows.append(fut.result())
+                    print(f"zflock faults: {k}/{len(jobs)} {rows[-1]['study']} {rows[-1]['controller']} {rows[-1]['level']}", file=sys.stderr)
+            finally:
+                pool.shutdown(cancel_futures=True)  # interrupted: the rows not yet begun are not run
+    except KeyboardInterrupt:
+        interrupted = True
+        print(f"zflock faults: interrupted after {len(rows)} of {len(jobs)} rows", file=sys.stderr)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     cmd = "zflock faults " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["faults"] else "zflock faults"
     how = "distributed lockstep runs" if args.processes else "runs of zflock sim"
-    print(f"`{cmd.strip()}` ({stamp}, {len(rows)} {how} in {time.perf_counter() - t0:.0f} s)\n")
+    print(f"`{cmd.strip()}` ({stamp}, {len(rows)} {how} in {time.perf_counter() - t0:.0f} s{', interrupted' if interrupted else ''})\n")
     print(table(rows))
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1) + "\n")
-    return 0
+    return 130 if interrupted else 0
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt

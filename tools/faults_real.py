@@ -131,8 +131,12 @@ def launcher_row(scn: Scenario, kind: str, work: Path) -> dict:
     finally:
         for p in (launcher, extra):
             if p is not None and p.poll() is None:
-                p.terminate()
-                p.wait(timeout=30)
+                p.terminate()  # zflock run stops its nodes (an interrupted campaign too)
+                try:
+                    p.wait(timeout=60)
+                except subprocess.TimeoutExpired:
+                    p.kill()  # its nodes follow: they die with their launcher (PR_SET_PDEATHSIG)
+                    p.wait()
     if launcher.returncode != 0:
         raise LaunchError(f"campaign: zflock run exited {launcher.returncode}; see {work / 'launcher.err'}")
     return json.loads(stdout)

@@ -343,7 +343,7 @@ def run(args: argparse.Namespace) -> int:
         if world is not None and world.alive():
             world.signal(signal.SIGTERM)  # the world tells robots and recorder: aborted
             launch.wait([world], STOP_WORLD_S)
-        if world is not None:  # without a world the recorder has nothing to finish
+        if world is not None and mcap.exists():  # without a world, or before its start, the recorder has nothing to finish
             launch.wait([c for c in launch.children if c.name == "recorder"], FINISH_S)
     except LaunchError as exc:
         failure = str(exc)

@@ -9,7 +9,7 @@
   its Zenoh client configuration: its user and password, and the CA to check the router with;
 - ``router.json5``: the router's configuration: TLS, user/password authentication and an
   ``access_control`` profile with default deny, under which robot I may put only its own state,
-  command, rx and health keys and its liveliness token, and subscribe only to state cells, its
+  command and health keys and its liveliness token, and subscribe only to state cells, its
   own odometry and agents and the world's status; the world only its keys; the recorder only
   subscribes; the launcher only follows the world's status.
 
@@ -106,7 +106,7 @@ def profile(user: str) -> list[dict]:
     z = "zflock/*"
     if user.startswith("robot"):
         i = user.removeprefix("robot")
-        mine = [f"{z}/state/*/*/{i}", f"{z}/robot/{i}/cmd", f"{z}/robot/{i}/rx", f"{z}/health/{user}"]
+        mine = [f"{z}/state/*/*/{i}", f"{z}/robot/{i}/cmd", f"{z}/health/{user}"]
         hears = [f"{z}/state/**", f"{z}/robot/{i}/odom", f"{z}/robot/{i}/beta", f"{z}/world/status"]
         return [
             _rule(f"{user}-put", ["put"], "ingress", mine),

@@ -9,7 +9,7 @@ key                                             message                  who put
 ``zflock/<run>/robot/<id>/odom``                Odometry                 world
 ``zflock/<run>/robot/<id>/beta``                ProjectionAgents         world (robots sensing)
 ``zflock/<run>/robot/<id>/cmd``                 Command                  robot
-``zflock/<run>/robot/<id>/rx``                  RxLog                    robot
+``zflock/<run>/robot/<id>/rx``                  RxLog                    older robots (now in Command)
 ``zflock/<run>/world/graph``                    Graph                    world
 ``zflock/<run>/world/status``                   WorldStatus              world
 ``zflock/<run>/world/scenario``                 RunSpec (queryable)      world answers ``get``

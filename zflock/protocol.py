@@ -100,7 +100,11 @@ class Command(Message, tag="cmd"):
     """Robot ``id`` -> world: the commands computed from odometry ``tick``.
 
     ``neighbours`` are the robots whose states the laws used (the hysteresis graph's N_i), with
-    the ``neighbour_ticks`` of those states; ``sensing`` lists the obstacles whose agents were used.
+    the ``neighbour_ticks`` of those states; ``obstacles`` lists the obstacles whose agents were used.
+    ``rx_*``: every robot-state message taken in since the last command, in delivery order (the
+    sender, its tick, its age at delivery: receive wall time minus ``sent_ns``), for the analysis'
+    loss, delay and reordering per link; the ``RxLog`` message of older recordings, folded in here
+    (one put and one recorded message less per control step).
     """
 
     id: RobotId
@@ -113,10 +117,13 @@ class Command(Message, tag="cmd"):
     compute_ns: Nanos = 0  # wall time spent in the laws
     sent_ns: Nanos = 0
     seq: Tick = 0  # the robot's own control-loop count (realtime); = tick in lockstep
+    rx_senders: list[RobotId] = []
+    rx_sender_ticks: list[Tick] = []
+    rx_age_ns: list[Nanos] = []
 
 
 class RxLog(Message, tag="rx"):
-    """Robot ``id``: every robot-state message it took in while computing ``tick`` (for loss/age stats)."""
+    """Robot ``id``: the states it took in for ``tick``; older recordings' (now ``Command.rx_*``), still read."""
 
     id: RobotId
     senders: list[RobotId] = []
@@ -247,6 +254,8 @@ def _check_ids(msg: Message, robots: int | None) -> None:
 def _check_cmd(msg: Command) -> None:
     if len(msg.neighbours) != len(msg.neighbour_ticks):
         raise ProtocolError("cmd: neighbours and neighbour_ticks differ in length", "inconsistent")
+    if not len(msg.rx_senders) == len(msg.rx_sender_ticks) == len(msg.rx_age_ns):
+        raise ProtocolError("cmd: rx_senders, rx_sender_ticks and rx_age_ns differ in length", "inconsistent")
 
 
 def _check_graph(msg: Graph) -> None:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import msgspec
 import numpy as np
 
-from zflock import faults, keys
+from zflock import faults
 from zflock.tools.analysis.goals import tick_scenario
 from zflock.tools.analysis.replay import BLOCK_VALUES, Replay
 
@@ -143,33 +143,6 @@ def link_lines(c: dict) -> list[str]:
     return out
 
 
-def rx_entry_ticks(rp: Replay) -> np.ndarray | None:
-    """Per rx log entry the tick its receiver logged it at, aligned with ``rp.rx_sender``; None if unknown.
-
-    Taken from the replay when it has it, else read back from the rx channel (the same messages
-    the replay kept: ids and parallel lists valid), checked against the replay's entries.
-    """
-    have = getattr(rp, "rx_recv_tick", None)
-    if have is not None:
-        return have
-    view = msgspec.defstruct("RxTicks", [("tick", int), ("id", int), ("senders", list[int]), ("sender_ticks", list[int]), ("age_ns", list[int])])
-    dec = msgspec.json.Decoder(view)
-    topic = keys.channel(keys.rx(rp.rec.info.run, 0))
-    ticks, recv = [], []
-    for batch in rp.rec.iter_chunks({topic}):
-        for payload in batch.payloads.get(topic, []):
-            try:
-                m = dec.decode(payload)
-            except (msgspec.ValidationError, msgspec.DecodeError):
-                continue
-            ok = m.id < rp.n and len(m.senders) == len(m.sender_ticks) == len(m.age_ns) and all(0 <= s < rp.n for s in m.senders)
-            if ok:
-                ticks += [m.tick] * len(m.senders)
-                recv += [m.id] * len(m.senders)
-    out = np.asarray(ticks, dtype=np.int64)
-    return out if np.array_equal(np.asarray(recv, dtype=np.int64), rp.rx_recv) else None
-
-
 class LinkStats:
     """What each link (receiver i <- sender j, arrays [i, j]) delivered, lost and when."""
 
@@ -200,7 +173,7 @@ class LinkStats:
         self.age_sq = np.bincount(link, weights=ms * ms, minlength=nn).reshape(n, n)
         self.late_all = np.zeros(0, np.int64)
         self.late_sum = None
-        ticks = rx_entry_ticks(rp) if self.mode == "lockstep" and link.size else None
+        ticks = rp.rx_recv_tick if self.mode == "lockstep" and link.size else None
         if ticks is not None:
             self.late_all = np.maximum(ticks - st - 1, 0)
             self.late_sum = np.bincount(link, weights=self.late_all, minlength=nn).reshape(n, n)

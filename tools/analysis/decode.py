@@ -59,11 +59,18 @@ def _max_abs_theta_ddot(ms: list) -> np.ndarray:
 
 
 class _Columns:
-    """One channel's messages as numpy columns, appended chunk by chunk; list fields flattened with lengths."""
+    """One channel's messages as numpy columns, appended chunk by chunk; list fields flattened with lengths.
 
-    def __init__(self, scalars: dict[str, type], lists: tuple[str, ...] = (), derived: dict | None = None) -> None:
+    ``parallel``: groups of list fields that must be equally long in each message (default: all of them).
+    """
+
+    def __init__(
+        self, scalars: dict[str, type], lists: tuple[str, ...] = (), derived: dict | None = None,
+        parallel: tuple[tuple[str, ...], ...] | None = None,
+    ) -> None:
         self.scalars = scalars
         self.lists = lists
+        self.parallel = (lists,) if parallel is None else parallel
         self.derived = derived or {}
         self.parts: dict[str, list[np.ndarray]] = {k: [] for k in (*scalars, *lists, *self.derived)}
         self.len_parts: dict[str, list[np.ndarray]] = {k: [] for k in lists}
@@ -107,10 +114,10 @@ class _Columns:
         if "id" in cols:
             drop(cols["id"] >= n, f"robot id outside 0..{n - 1}")
         if self.lists:
-            first = lens[self.lists[0]]
-            for name in self.lists[1:]:
-                drop(lens[name] != first, "list lengths differ")
-            for name in ("src", "dst", "senders"):
+            for group in self.parallel:
+                for name in group[1:]:
+                    drop(lens[name] != lens[group[0]], "list lengths differ")
+            for name in ("src", "dst", "senders", "rx_senders"):
                 if name in cols and cols[name].size:
                     owner = np.repeat(np.arange(size), lens[name])
                     drop(np.bincount(owner[cols[name] >= n], minlength=size) > 0, f"robot id outside 0..{n - 1}")
@@ -148,6 +155,8 @@ def _plausibility(scn: Scenario) -> dict:
     return {"odom": odom, "cmd": cmd}
 
 
+RX_LISTS = ("rx_senders", "rx_sender_ticks", "rx_age_ns")  # Command's rx log, parallel lists
+
 # Per kind: the columns that make a message the same message in two parts of one run.
 _SAME = {"odom": ("tick", "id"), "cmd": ("id", "tick", "seq"), "beta": ("tick", "id"), "graph": ("tick",), "state": ("tick", "id"), "rx": ("tick", "id")}
 
@@ -166,10 +175,11 @@ class Decoded:
         self.first_error: dict[str, str] = {}
         m = protocol
         i, f, b = np.int64, float, bool
-        nb = ("neighbour_ticks",) if comm else ()
+        # Over a network: what the laws used, and what each robot took in (its rx log, in its commands)
+        nb, rx = (("neighbour_ticks",), RX_LISTS) if comm else ((), ())
         spec = {
             "odom": (m.Odometry, _Columns({"tick": i, "t_ns": i, "id": i, "x": f, "y": f, "theta": f, "v": f, "w": f, "u_clipped": b, "tau_clipped": b})),
-            "cmd": (m.Command, _Columns({"tick": i, "t_ns": i, "id": i, "u": f, "tau": f, "seq": i}, nb)),
+            "cmd": (m.Command, _Columns({"tick": i, "t_ns": i, "id": i, "u": f, "tau": f, "seq": i}, (*nb, *rx), parallel=(nb, rx))),
             "beta": (m.ProjectionAgents, _Columns({"tick": i, "id": i}, derived={"theta_ddot": _max_abs_theta_ddot})),
             "graph": (m.Graph, _Columns({"tick": i}, ("src", "dst"))),
             "state": (m.RobotState, _Columns({"tick": i, "id": i})),

@@ -63,11 +63,11 @@ class Replay:
     # communication (distributed runs; empty otherwise): states sent, what each robot took in, staleness at use
     state_tick: np.ndarray  # (S,) per RobotState
     state_id: np.ndarray
-    rx_tick: np.ndarray  # (M,) per RxLog: the tick its robot computed
+    rx_tick: np.ndarray  # (M,) per rx log (a command's rx lists, or an older file's RxLog): the tick its robot computed
     rx_id: np.ndarray
-    rx_recv: np.ndarray  # (F,) per RxLog entry: receiver, sender, the state's tick, age at receive
+    rx_recv: np.ndarray  # (F,) per rx log entry: receiver, sender, the state's tick, age at receive
     rx_sender: np.ndarray
-    rx_recv_tick: np.ndarray  # (F,) per RxLog entry: the tick of the command it was taken in for
+    rx_recv_tick: np.ndarray  # (F,) per rx log entry: the tick of the command it was taken in for
     rx_sender_tick: np.ndarray
     rx_age_ns: np.ndarray
     staleness: np.ndarray  # (U,) cmd tick - neighbour tick, per neighbour state used
@@ -172,20 +172,50 @@ def load(rec: Recording, *, progress: bool = False) -> Replay:
         hit = ticks[pos] == be["tick"]  # agents of a tick without odometry are not on the timeline
         np.maximum.at(beta_max, pos[hit], be["theta_ddot"][hit])
 
-    st, rx = dec.finish("state"), dec.finish("rx")
-    staleness = np.repeat(cm["tick"], cm["neighbour_ticks_len"]) - cm["neighbour_ticks"] if "neighbour_ticks" in cm else np.zeros(0, np.int64)
+    once = first_of_each(cm["id"], cm["tick"], cm["seq"])  # a command sent again (to a restarted world) counts once
+    st, rx = dec.finish("state"), rx_logs(dec.finish("rx"), cm, once)
+    staleness = np.zeros(0, np.int64)
+    if "neighbour_ticks" in cm:
+        staleness = (np.repeat(cm["tick"], cm["neighbour_ticks_len"]) - cm["neighbour_ticks"])[np.repeat(once, cm["neighbour_ticks_len"])]
     return Replay(
         rec=rec, scn=scn, n=n, ticks=ticks, t_ns=t_ns, present=present, **state, u=u, tau=tau,
         clipped_u=clipped_u, clipped_tau=clipped_tau, graph_of_tick=graph_of_tick, g_ptr=g_ptr,
         g_src=gr["src"], g_dst=gr["dst"], beta_max=beta_max,
         counts=dict(counts), bad=dict(dec.bad), first_error=dec.first_error, statuses=dec.status, health=dec.health,
-        state_tick=st["tick"], state_id=st["id"], rx_tick=rx["tick"], rx_id=rx["id"],
-        rx_recv=np.repeat(rx["id"], rx["senders_len"]),
-        rx_recv_tick=np.repeat(rx["tick"], rx["senders_len"]), rx_sender=rx["senders"], rx_sender_tick=rx["sender_ticks"],
-        rx_age_ns=rx["age_ns"], staleness=staleness, commands_missing=seq_gaps(cm["id"], cm["seq"], cm["part"]),
+        state_tick=st["tick"], state_id=st["id"], **rx, staleness=staleness, commands_missing=seq_gaps(cm["id"], cm["seq"], cm["part"]),
         parts=len(getattr(rec, "parts", ())) or 1, gaps=recording_gaps(ticks), duplicates=dict(dec.dups),
         graph_tick=gr["tick"], braked_tick=braked[:, 0], braked_id=braked[:, 1],
     )
+
+
+def rx_logs(legacy: dict[str, np.ndarray], cm: dict[str, np.ndarray], once: np.ndarray) -> dict[str, np.ndarray]:
+    """The rx log entries of a run: an older file's ``RxLog`` messages, then the ``rx_*`` lists of the
+    commands ``once`` (M,) marks (each command once: a robot sends one again to a restarted world).
+
+    -> the Replay's ``rx_*`` fields: per log (M,) ``rx_tick``, ``rx_id``; per entry (F,) the rest.
+    """
+    logs = [(legacy["tick"], legacy["id"], legacy["senders_len"], legacy["senders"], legacy["sender_ticks"], legacy["age_ns"])]
+    if "rx_senders" in cm:
+        entry = np.repeat(once, cm["rx_senders_len"])
+        logs.append((cm["tick"][once], cm["id"][once], cm["rx_senders_len"][once], cm["rx_senders"][entry],
+                     cm["rx_sender_ticks"][entry], cm["rx_age_ns"][entry]))
+    tick, rid, lens, sender, sender_tick, age = (np.concatenate(c) for c in zip(*logs))
+    return {
+        "rx_tick": tick, "rx_id": rid, "rx_recv": np.repeat(rid, lens), "rx_recv_tick": np.repeat(tick, lens),
+        "rx_sender": sender, "rx_sender_tick": sender_tick, "rx_age_ns": age,
+    }
+
+
+def first_of_each(*key_cols: np.ndarray) -> np.ndarray:
+    """(M,) True for the first message in file order of each key (its values in ``key_cols``, each (M,))."""
+    m = key_cols[0].size
+    order = np.lexsort((np.arange(m), *reversed(key_cols)))  # by key, then file order
+    starts = np.ones(m, dtype=bool)
+    if m > 1:
+        starts[1:] = np.logical_or.reduce([c[order][1:] != c[order][:-1] for c in key_cols])
+    out = np.zeros(m, dtype=bool)
+    out[order[starts]] = True
+    return out
 
 
 def seq_gaps(ids: np.ndarray, seqs: np.ndarray, parts: np.ndarray | None = None) -> int:

@@ -174,9 +174,10 @@ def _from_recording(mcap: Path) -> dict:
     for _topic, payload, _lt, _pt in rec.messages([keys.channel(keys.rx(rec.info.run, 0)), keys.channel(keys.cmd(rec.info.run, 0)),
                                                    keys.channel(keys.health(rec.info.run, "x"))]):
         m = dec.decode(payload)
-        if isinstance(m, protocol.RxLog):
+        if isinstance(m, protocol.RxLog):  # an older robot's
             rx_per_tick.setdefault(m.id, []).append(len(m.senders))
         elif isinstance(m, protocol.Command):
+            rx_per_tick.setdefault(m.id, []).append(len(m.rx_senders))
             nb_per_tick.setdefault(m.id, []).append(len(m.neighbours))
             cmd_ids.append(m.id)
             cmd_seqs.append(m.seq)

@@ -2,7 +2,7 @@
 
 The same processes (router, world, recorder, one process per robot), the same keys (cell
 subscriptions of ``R + margin`` around each robot, ``keys.*``), the same message sizes and
-counts per tick (odometry to each robot; each robot's state, command and rx log; the recorder
+counts per tick (odometry to each robot; each robot's state and command, its rx log inside; the recorder
 subscribed to ``zflock/<run>/**``) and the same congestion control — with the laws, the
 validation, the physics and the recording replaced by no-ops: payloads are real encoded messages
 built once, sent as bytes, counted on arrival and never decoded. What zflock's runtime costs
@@ -40,10 +40,7 @@ def _payloads(run: str, neighbours: int = 4, heard: int = 12) -> dict[str, bytes
         "cmd": protocol.encode(protocol.Command(
             run=run, tick=1234, t_ns=12_340_000_000, id=7, u=f / 11, tau=-f / 13, neighbours=list(range(neighbours)),
             neighbour_ticks=[1233] * neighbours, theta_ref=f, compute_ns=123_456, sent_ns=1_765_000_000_000_000_000, seq=1234,
-        )),
-        "rx": protocol.encode(protocol.RxLog(
-            run=run, tick=1234, t_ns=12_340_000_000, id=7, senders=list(range(heard)), sender_ticks=[1233] * heard,
-            age_ns=[123_456] * heard,
+            rx_senders=list(range(heard)), rx_sender_ticks=[1233] * heard, rx_age_ns=[123_456] * heard,
         )),
         "status": protocol.encode(protocol.WorldStatus(run=run, tick=1234, t_ns=12_340_000_000, state="done", ticks=10_000)),
     }
@@ -92,7 +89,6 @@ def agent(session: zenoh.Session, args: argparse.Namespace) -> str:
     subs = [session.declare_subscriber(keys.state_cell(run, c), zenoh.handlers.FifoChannel(8192)) for c in cells]
     state = session.declare_publisher(keys.state(run, keys.cell_of(args.x, args.y, args.cell), rid), congestion_control=cc, allowed_destination=remote)
     cmd = session.declare_publisher(keys.cmd(run, rid), congestion_control=cc, allowed_destination=remote)
-    rx = session.declare_publisher(keys.rx(run, rid), congestion_control=cc, allowed_destination=remote)
     odom = session.declare_subscriber(keys.odom(run, rid), zenoh.handlers.FifoChannel(8192))
     token = session.liveliness().declare_token(keys.alive_robot(run, rid))  # held: a dropped token is undeclared
     heard = steps = misses = 0
@@ -104,7 +100,6 @@ def agent(session: zenoh.Session, args: argparse.Namespace) -> str:
             while s.try_recv() is not None:
                 heard += 1
         cmd.put(pay["cmd"])
-        rx.put(pay["rx"])
 
     if args.mode == "lockstep":
         while odom.recv().payload.to_bytes() != END:

@@ -8,12 +8,12 @@ Schemas are named ``zflock.<Message>`` (``foxglove.SceneUpdate`` for the scene).
 carries its CRC-32 (``DataEnd``), chunks theirs.
 
 Log time: ``epoch_ns + t_ns``, never earlier than the previous message of its channel. In a
-distributed run a message can reach the recorder after a later one of its channel: a robot
-descheduled between its command and its ``rx`` log of tick k is overtaken by another robot's tick
-k+1 log, and ``health/*`` reports come whenever a node sends them. Such a message is logged when
-it arrived (the channel's latest log time; MCAP's log time is when a message was recorded), its
-own tick and ``t_ns`` are in the message, so every channel is in log-time order in the file and
-Foxglove plays it without jumps back.
+distributed run a message can reach the recorder after a later one of its channel: in realtime a
+robot descheduled before its command of tick k is overtaken by another robot's tick k+1 command
+on ``robot/*/cmd``, and ``health/*`` reports come whenever a node sends them. Such a message is
+logged when it arrived (the channel's latest log time; MCAP's log time is when a message was
+recorded), its own tick and ``t_ns`` are in the message, so every channel is in log-time order
+in the file and Foxglove plays it without jumps back.
 """
 
 from __future__ import annotations
