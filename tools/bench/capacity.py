@@ -4,7 +4,8 @@
   from the same run: ticks/s and CPU per tick by process kind, each as zflock / skeleton.
 - ``capacity_rows``: realtime capacity, the headline number: the largest flock (random layout)
   whose robots meet >= 99 % of their control deadlines at each control rate, for zflock and the
-  skeleton, up a ladder of flock sizes (a size that misses ends its ladder).
+  skeleton, up a ladder of flock sizes (a size that misses ends its ladder, after one try halfway
+  back to the last size met).
 """
 
 from __future__ import annotations
@@ -80,16 +81,28 @@ def _skeleton_met(scn: Scenario, folder: Path) -> tuple[float, float]:
 def capacity_rows(base: Path, rates: tuple[float, ...], duration: float) -> list[tuple[str, str, str]]:
     rows: list[tuple[str, str, str]] = []
     for hz in rates:
-        best: dict[str, int] = {}
-        for kind, measure in (("skeleton", _skeleton_met), ("zflock", _zflock_met)):
-            best[kind] = 0
-            for n in LADDER:
-                print(f"capacity: {kind}, {n} robots at {hz:g} Hz, {duration:g} s ...", file=sys.stderr)
-                met, cpu_us = measure(_realtime(n, hz, duration), base / f"cap-{kind}-{hz:g}-{n}")
-                rows.append((f"  {kind}, {n} robots at {hz:g} Hz", f"{met * 100:.2f} % deadlines met", f"robot CPU per step {cpu_us:.0f} us"))
-                if met < MET:
-                    break
-                best[kind] = n
+        best = {kind: _largest_met(kind, measure, hz, duration, base, rows) for kind, measure in (("skeleton", _skeleton_met), ("zflock", _zflock_met))}
         rows.append((f"realtime capacity at {hz:g} Hz (>= 99 % deadlines)", f"zflock {best['zflock']}, skeleton {best['skeleton']} robots",
                      f"{_ratio(best['zflock'], best['skeleton'])} (target >= 0.8x and >= 40 robots)"))
     return rows
+
+
+def _largest_met(kind: str, measure, hz: float, duration: float, base: Path, rows: list) -> int:
+    """Up the LADDER to the first size that misses, then one try halfway back (the ratios at half a
+    rung's resolution); each run's row appended to ``rows``. -> the largest size met (0: none)."""
+
+    def meets(n: int) -> bool:
+        print(f"capacity: {kind}, {n} robots at {hz:g} Hz, {duration:g} s ...", file=sys.stderr)
+        met, cpu_us = measure(_realtime(n, hz, duration), base / f"cap-{kind}-{hz:g}-{n}")
+        rows.append((f"  {kind}, {n} robots at {hz:g} Hz", f"{met * 100:.2f} % deadlines met", f"robot CPU per step {cpu_us:.0f} us"))
+        return met >= MET
+
+    best = 0
+    for lo, hi in zip((0, *LADDER), LADDER):
+        if meets(hi):
+            best = hi
+            continue
+        if lo and meets(mid := (lo + hi) // 2):
+            best = mid
+        break
+    return best
