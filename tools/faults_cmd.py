@@ -13,6 +13,9 @@ robots 10-14 (the outer circle's eastern arc) from the other ten, both ways, fro
 Verdict per row: no pair closer than r0, no obstacle contact, heading and speed converged, the
 commands within the theorem's bounds, and the graph connected at every tick -- except, under a
 partition, inside its window and up to ``REJOIN_S`` after it ends (then: "rejoined at").
+
+Ctrl-C or SIGTERM stops the campaign: the row under way is stopped with its processes (and
+network namespaces), the rows so far are printed and written, and the exit status is 130.
 """
 
 from __future__ import annotations
