@@ -19,12 +19,20 @@ import numpy as np
 
 from zflock.config import LawParams
 
-# I0 = integral of exp(-x^2 / (1 - x^2)) over (-1, 1), the bump's area (READINGS: ~1.20690).
-# 200-point Gauss-Legendre: the integrand is C-infinity with all derivatives vanishing at +-1.
-_GL_X, _GL_W = np.polynomial.legendre.leggauss(200)
-_GL_X.setflags(write=False)
-_GL_W.setflags(write=False)
-I0 = float(np.sum(_GL_W * np.exp(-(_GL_X**2) / (1.0 - _GL_X**2))))
+# I0 = integral of exp(-x^2 / (1 - x^2)) over (-1, 1), the bump's area (READINGS: ~1.20690), by
+# 200-point Gauss-Legendre (the integrand is C-infinity with all derivatives vanishing at +-1).
+# A literal, the quadrature's value to the last bit (tests/test_control.py recomputes it): the rule
+# is an eigenproblem that cost every robot process ~0.1 s at import, and robots need only I0.
+I0 = 1.206900322437883
+
+
+@functools.cache
+def gauss_legendre() -> tuple[np.ndarray, np.ndarray]:
+    """The 200-point Gauss-Legendre nodes and weights on [-1, 1], (200,) each, read-only; computed on first use."""
+    x, w = np.polynomial.legendre.leggauss(200)
+    x.setflags(write=False)
+    w.setflags(write=False)
+    return x, w
 
 
 # --------------------------------------------------------------------------- saturations
@@ -93,8 +101,9 @@ def _bump_integral(x: np.ndarray) -> np.ndarray:
     """F(x) = integral of the kernel from -1 to clip(x, -1, 1). x: (K,) -> (K,)."""
     x = np.clip(np.asarray(x, dtype=float), -1.0, 1.0)
     half = (x + 1.0) / 2.0  # (K,)
-    nodes = half[..., None] * (_GL_X + 1.0) - 1.0  # (K, 200) nodes mapped onto [-1, x]
-    partial = half * np.sum(_GL_W * _bump_kernel(nodes), axis=-1)
+    gl_x, gl_w = gauss_legendre()
+    nodes = half[..., None] * (gl_x + 1.0) - 1.0  # (K, 200) nodes mapped onto [-1, x]
+    partial = half * np.sum(gl_w * _bump_kernel(nodes), axis=-1)
     return np.where(x >= 1.0, I0, partial)  # the full integral is I0 exactly, not a re-rounded copy
 
 

@@ -246,6 +246,17 @@ def test_the_papers_constants_as_readings_gives_them():
     assert control.phi_max(uneven) == pytest.approx(paper.phi_max(uneven), rel=1e-12) == 2 * paper.bump_peaks(uneven)[1]
 
 
+def test_the_literal_i0_is_the_200_point_quadrature_to_the_last_bit():
+    """control.I0 is written out (robots skip the eigenproblem at import); it must be what the
+    code's own rule gives, bit for bit, and the bump's full integral is exactly it. Kills: a
+    literal one ulp off (the laws would no longer use the quadrature they document), a rule of
+    another order."""
+    x, w = control.gauss_legendre()
+    assert x.shape == w.shape == (200,) and not x.flags.writeable, (x.shape, x.flags.writeable)
+    assert control.I0 == float(np.sum(w * np.exp(-(x**2) / (1.0 - x**2)))), control.I0
+    assert control._bump_integral(np.array([1.0, 5.0]))[0] == control.I0
+
+
 @settings(max_examples=50, deadline=None)
 @given(p=params_strategy, n=st.integers(0, 30), n_obs=st.integers(0, 5), ddot=st.floats(-50, 50), spread=st.floats(0, 20))
 def test_bounds_are_the_papers_formulas(p, n, n_obs, ddot, spread):
