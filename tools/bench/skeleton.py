@@ -50,7 +50,8 @@ def world(session: zenoh.Session, args: argparse.Namespace) -> str:
     run, n, cc = args.run, args.robots, tick_congestion(args.mode)
     pay = _payloads(run)
     odom = [session.declare_publisher(keys.odom(run, i), congestion_control=cc) for i in range(n)]
-    status = session.declare_publisher(keys.status(run), congestion_control=cc)
+    # The end is sent with BLOCK: the recorder stops on it, and a realtime flood may DROP a sample.
+    status = session.declare_publisher(keys.status(run), congestion_control=zenoh.CongestionControl.BLOCK)
     cmds = session.declare_subscriber(keys.cmd(run, "*"), zenoh.handlers.FifoChannel(65536))
     alive = session.liveliness().declare_subscriber(f"{keys.run_prefix(run)}/alive/**", zenoh.handlers.FifoChannel(4096), history=True)
     seen: set[str] = set()
