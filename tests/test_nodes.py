@@ -166,6 +166,34 @@ def _recv(sub, timeout_s: float = 5.0):
     raise AssertionError("no message")
 
 
+def test_a_world_killed_while_publishing_a_tick_has_saved_that_tick(peers, tmp_path):
+    """The checkpoint holds tick k before any robot can see odometry k. A world that dies after its
+    first odometry put must resume at k (robots that saw k resend their command; the others take k
+    as new), not at k - 1, which a robot already at k drops as stale (the run then stalls for
+    robot_timeout and brakes it). Kills: the checkpoint written after the puts (as before)."""
+    from zflock.world import checkpoint
+
+    a, _b = peers
+    scn = load_scenario("paper-free")
+    path = tmp_path / "world.ckpt"
+    world = World(a, scn, RUN, Node("world", LOG, StopSignals(signals=()), Drops(LOG)), path)
+
+    class Killed(Exception):
+        pass
+
+    class DiesOnPut:
+        def put(self, payload: bytes) -> None:
+            raise Killed  # the process ends here, with robot 0's odometry on the wire
+
+    world._set_tick(7)
+    world.odom_pub[0] = DiesOnPut()
+    with pytest.raises(Killed):
+        world.publish_tick()
+    got = checkpoint.read(path, RUN, scn, scn.ticks)[0]
+    world.finish("aborted", "test over")
+    assert got == 7, f"a world killed publishing tick 7 resumes at tick {got}"
+
+
 def test_world_counts_hostile_commands(peers):
     a, b = peers
     scn = load_scenario("paper-free")

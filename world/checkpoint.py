@@ -1,10 +1,11 @@
-"""The world's checkpoint: its true state at the tick it last published, so that a world process
+"""The world's checkpoint: its true state at its latest tick (saved just before publishing it), so that a world process
 killed mid-run is restarted where it was (``zflock world --checkpoint PATH --resume``).
 
-Written after every published tick, read once at a resumed start. It holds what the next step
-needs and nothing a robot could not confirm: tick k, X_k and the commands applied over the step
-into it (the obstacle agents' u). The resumed world publishes tick k again; the robots that had
-already commanded it send that command again (``agent.ending.LastCommand``), so the run goes on
+Written for every tick just before it is published (so no robot is ever ahead of it), read once
+at a resumed start. It holds what the next step needs and nothing a robot could not confirm:
+tick k, X_k and the commands applied over the step into it (the obstacle agents' u). The resumed
+world publishes tick k again; the robots that had already commanded it send that command again
+(``agent.ending.LastCommand``) and those that had not seen it take it as new, so the run goes on
 as if the world had never gone: lockstep equals ``zflock sim`` across the restart.
 
 Every tick, so it must cost next to nothing (measured: a temp file and a rename cost the world

@@ -158,14 +158,17 @@ class World:
         """beta (sensing robots) then odom, for every robot, live or not (a dead robot's body still moves)."""
         st, applied = self.state, self.applied
         betas, odoms = tick.robot_messages(self.run, self.tick, self.t_ns, st, applied, self.obstacles.sense(st, applied.u))
+        # Saved before any robot can see the tick: a world killed while publishing resumes at it, which
+        # a robot that saw it answers again (its last command) and one that did not takes as new. Saved
+        # after, a robot already at tick k would be asked for k - 1, which it no longer answers.
+        if self.ckpt is not None:
+            self.ckpt.write(self.tick, self.t_ns, st, applied)
         enc = protocol.encode
         for i, odom in enumerate(odoms):
             beta = betas.get(i)
             if beta is not None:
                 self.beta_pub[i].put(enc(beta))
             self.odom_pub[i].put(enc(odom))
-        if self.ckpt is not None:
-            self.ckpt.write(self.tick, self.t_ns, st, applied)
 
     # -- commands
     def take(self, sample: zenoh.Sample) -> protocol.Command | None:
