@@ -229,15 +229,14 @@ def run(args: argparse.Namespace) -> int:
                 rows.append(_process_row(*job))
                 if args.json:  # after every row: hours of runs are not lost to a late failure
                     args.json.write_text(json.dumps(rows, indent=1) + "\n")
-                row = rows[-1]
-                print(f"zflock faults: {k}/{len(jobs)} {row['study']} {row['controller']} {row['level']} ({row['wall_s']} s)", file=sys.stderr)
+                _progress(k, len(jobs), rows[-1], f" ({rows[-1]['wall_s']} s)")
         else:
             pool = concurrent.futures.ProcessPoolExecutor(max_workers=min(args.jobs, len(jobs)))
             try:
                 futures = [pool.submit(_row, *j) for j in jobs]
                 for k, fut in enumerate(futures, 1):
                     rows.append(fut.result())
-                    print(f"zflock faults: {k}/{len(jobs)} {rows[-1]['study']} {rows[-1]['controller']} {rows[-1]['level']}", file=sys.stderr)
+                    _progress(k, len(jobs), rows[-1])
             finally:
                 pool.shutdown(cancel_futures=True)  # interrupted: the rows not yet begun are not run
     except KeyboardInterrupt:
@@ -253,6 +252,10 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1) + "\n")
     return 130 if interrupted else 0
+
+
+def _progress(k: int, n: int, row: dict, extra: str = "") -> None:
+    print(f"zflock faults: {k}/{n} {row['study']} {row['controller']} {row['level']}{extra}", file=sys.stderr)
 
 
 def _interrupt(signum: int, frame: object) -> None:

@@ -129,14 +129,8 @@ def launcher_row(scn: Scenario, kind: str, work: Path) -> dict:
                                      stdout=open(work / "robot-again.log", "wb"), stderr=subprocess.STDOUT)
         stdout, _ = launcher.communicate(timeout=7200)
     finally:
-        for p in (launcher, extra):
-            if p is not None and p.poll() is None:
-                p.terminate()  # zflock run stops its nodes (an interrupted campaign too)
-                try:
-                    p.wait(timeout=60)
-                except subprocess.TimeoutExpired:
-                    p.kill()  # its nodes follow: they die with their launcher (PR_SET_PDEATHSIG)
-                    p.wait()
+        # zflock run stops its nodes (an interrupted campaign too); killed, they die with it (PR_SET_PDEATHSIG)
+        _stop([p for p in (launcher, extra) if p is not None], 60)
     if launcher.returncode != 0:
         raise LaunchError(f"campaign: zflock run exited {launcher.returncode}; see {work / 'launcher.err'}")
     return json.loads(stdout)
@@ -178,16 +172,22 @@ def netns_row(scn: Scenario, seconds: float, work: Path) -> dict:
         if world.wait(timeout=7200) != 0 or rec.wait(timeout=120) != 0:
             raise LaunchError(f"campaign: world or recorder failed; see {work}")
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        _stop(procs, 15)
         hosts.remove()
     return _analysed(mcap)
+
+
+def _stop(procs: list[subprocess.Popen], timeout_s: float) -> None:
+    """SIGTERM every one still running, then SIGKILL whichever has not ended ``timeout_s`` later; all reaped."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
 
 
 def run_row(scn: Scenario, level: ProcessLevel) -> dict:

@@ -25,7 +25,7 @@ from zflock.config import Scenario
 from zflock.errors import RecordingError
 from zflock.layouts import State
 from zflock.recording import Recording
-from zflock.recording.parts import recording_gaps
+from zflock.recording.parts import later_copies, recording_gaps
 from zflock.tools.analysis.decode import Decoded, Topics
 
 BLOCK_VALUES = 4_000_000  # array elements per block of vectorised work (bounds memory)
@@ -208,14 +208,7 @@ def rx_logs(legacy: dict[str, np.ndarray], cm: dict[str, np.ndarray], once: np.n
 
 def first_of_each(*key_cols: np.ndarray) -> np.ndarray:
     """(M,) True for the first message in file order of each key (its values in ``key_cols``, each (M,))."""
-    m = key_cols[0].size
-    order = np.lexsort((np.arange(m), *reversed(key_cols)))  # by key, then file order
-    starts = np.ones(m, dtype=bool)
-    if m > 1:
-        starts[1:] = np.logical_or.reduce([c[order][1:] != c[order][:-1] for c in key_cols])
-    out = np.zeros(m, dtype=bool)
-    out[order[starts]] = True
-    return out
+    return ~later_copies(np.arange(key_cols[0].size), list(key_cols))  # each message its own "part": file order
 
 
 def seq_gaps(ids: np.ndarray, seqs: np.ndarray, parts: np.ndarray | None = None) -> int:

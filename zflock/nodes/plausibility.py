@@ -70,8 +70,7 @@ class Plausible:
 
     def kinematics(self, msg: protocol.RobotState | protocol.Odometry) -> None:
         """A state (or odometry) a robot could physically be in at its tick; ProtocolError ``implausible``."""
-        if msg.tick > self.ticks or abs(msg.t_ns - round(msg.tick * self.dt * 1e9)) > TIME_SLACK_NS:  # _tick's test, inline
-            self._tick(msg, self.ticks)  # raises, naming the rule
+        self._tick(msg, self.ticks)
         ar = self.arena
         theta_max = self.theta0 + ar.w_max * (msg.t_ns * 1e-9 + 1.0)
         if not (abs(msg.x) <= ar.half_size and abs(msg.y) <= ar.half_size):
