@@ -233,7 +233,8 @@ def _finish(launcher: subprocess.Popen, tmp_path) -> tuple[dict, object]:
 def _robot_series(rec, rid: int, applied: dict | None = None, sent: dict | None = None) -> tuple[dict[int, float], list[tuple[int, int]]]:
     """Robot ``rid``'s recorded odometry v per tick, and its commands as (tick, wall time the recorder wrote it).
     If given, ``applied`` gets per odometry tick the (u, tau) the world applied over the step before
-    it, and ``sent`` per command tick its (u, tau)."""
+    it, and ``sent`` per command tick every (u, tau) sent with it (realtime: a control step
+    without a newer odometry commands on the same tick again, with a new seq)."""
     v: dict[int, float] = {}
     cmds: list[tuple[int, int]] = []
     run = rec.info.run
@@ -249,7 +250,7 @@ def _robot_series(rec, rid: int, applied: dict | None = None, sent: dict | None 
         else:
             cmds.append((m.tick, pub_t))
             if sent is not None:
-                sent[m.tick] = (m.u, m.tau)
+                sent.setdefault(m.tick, set()).add((m.u, m.tau))
     return v, cmds
 
 
@@ -317,7 +318,7 @@ def test_realtime_robot_frozen_for_5_s_is_braked_and_shown_by_the_analysis(tmp_p
     finally:
         stop_all(launcher)
     applied: dict[int, tuple[float, float]] = {}
-    sent: dict[int, tuple[float, float]] = {}
+    sent: dict[int, set[tuple[float, float]]] = {}
     v, cmds = _robot_series(rec, 2, applied, sent)
     b = g["braking"]
     # Its last command before the stop (what it sends on waking, from odometry queued while it
@@ -328,13 +329,17 @@ def test_realtime_robot_frozen_for_5_s_is_braked_and_shown_by_the_analysis(tmp_p
     r2 = b["robots"]["2"]
     # The last command the world held: the one it applied over the step before the brake (odometry
     # of first_tick carries it). Under load a realtime command can reach the recorder and not the
-    # world (DROP), so this, not the recorder's last, is where the window counts from.
-    held = applied.get(r2["first_tick"])
-    a = max((t for t, uc in sent.items() if uc == held and t <= before), default=None)
+    # world (DROP), so this, not the recorder's last, is where the window counts from. Odometry
+    # comes every odometry_every ticks: the latest at or before first_tick carries it (a frozen
+    # robot's command is held for the whole stale window, so the step before is the same one).
+    held = applied[max(t for t in applied if t <= r2["first_tick"])]
+    a = max((t for t, ucs in sent.items() if held in ucs and t <= before), default=None)
     label += f"; applied before the brake {held}, the world's last command tick {a}"
     assert r2["stretches"] == 1 and a is not None and abs(r2["first_tick"] - (a + window + 1)) <= 1, label
     want_s = (t_cont - t_stop) / hz - 1.5
     assert want_s - 0.3 <= r2["longest_s"] <= want_s + 0.5, f"{label}: braked {r2['longest_s']:.2f} s, want {want_s:.2f} s"
-    assert abs(v[before]) > 1e-3, f"{label}: robot 2 was not moving (v {v[before]}): the test shows nothing"
+    # Paper-free's flock keeps its mean initial speed (~0.03 m/s in lockstep; realtime's delays move
+    # that consensus to -0.005..0.02 run to run): any |v| far above the braked 1e-9 shows the brake.
+    assert abs(v[before]) > 1e-5, f"{label}: robot 2 was not moving (v {v[before]}): the test shows nothing"
     braked_v = [abs(v[k]) for k in range(r2["first_tick"] + 1, r2["last_tick"] + 1) if k in v]
     assert braked_v and max(braked_v) < 1e-9, f"{label}: robot 2's |v| while braked up to {max(braked_v, default=None)}"

@@ -132,7 +132,7 @@ def test_lockstep_robot_uses_exactly_the_previous_ticks_states(peers):
     st = initial_state(scn)
     robot, _drops = _robot(a, scn)
     cmds = b.declare_subscriber(keys.cmd(RUN, 0), zenoh.handlers.FifoChannel(64))
-    senders = [1, 2, 3, 4, 5]
+    senders = [1, 2, 3, 4, 14]  # within R of robot 0 on the paper's circle (robot 5 is 10.2 m away)
 
     def put_states(tick: int) -> None:
         for i in senders:
@@ -141,7 +141,7 @@ def test_lockstep_robot_uses_exactly_the_previous_ticks_states(peers):
 
     robot.tick = robot.inbox.tick = 1
     _until(lambda: robot.inbox.heard(0, set(senders)), step=lambda: (put_states(0), robot.recv.drain_states()),
-           what="tick-0 states of robots 1..5")
+           what=f"tick-0 states of robots {senders}")
     put_states(1)  # a neighbour already at tick 1: must wait for tick 2
     _until(lambda: robot.inbox.heard(1, set(senders)), step=robot.recv.drain_states, what="tick-1 states")
     odom = _odom(0, 1, st)
@@ -150,7 +150,7 @@ def test_lockstep_robot_uses_exactly_the_previous_ticks_states(peers):
     expected = Brain(0, scn).decide(odom, [_state(i, 0, st) for i in senders], [])
     assert (cmd.u, cmd.tau, cmd.neighbours) == (expected.u, expected.tau, expected.neighbours), (cmd, expected)
     assert set(cmd.neighbour_ticks) <= {0}, f"tick-1 command used states of ticks {cmd.neighbour_ticks}"
-    assert cmd.neighbours, "robots 1..5 are within range of robot 0 on the paper's circles"
+    assert cmd.neighbours, f"robots {senders} are within range of robot 0 on the paper's circles"
     assert set(cmd.rx_senders) == set(senders) and set(cmd.rx_sender_ticks) == {0, 1}, cmd
     assert len(cmd.rx_age_ns) == len(cmd.rx_senders) and min(cmd.rx_age_ns) >= 0, cmd
     assert robot.inbox.by_tick.get(1), "the early tick-1 states must be kept for tick 2"

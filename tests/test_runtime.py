@@ -55,6 +55,7 @@ from zflock.recording.parts import RunRecording
 from zflock.tools.analyze import analyze
 from zflock.tools.launcher import ROBOT_NICE
 from zflock.tools.supervise import MAX_RESTARTS
+from zflock.world.realtime import odometry_every
 from zflock.world.sim import simulate
 
 # --------------------------------------------------------------------------- run helpers (test_faults uses them too)
@@ -221,6 +222,20 @@ def test_realtime_smoke(tmp_path):
     assert g["recording"]["status"]["state"] == "done", g["recording"]["status"]
     assert g["recording"]["commands_missing"] == 0, f"a 15-robot realtime run lost commands: {g['recording']}"
     assert g["d_min"] > 1.0, f"d_min {g['d_min']}"
+    # Odometry at the control rate (world.realtime.odometry_every): world_hz 100 / control_hz 50,
+    # so robot 0's odometry ticks are the even ones, one after another (the warm-up repeats tick 0).
+    rt = load_scenario(path).runtime
+    every = odometry_every(rt.world_hz, rt.control_hz)
+    ticks = sorted({m.tick for m in messages(run / "run.mcap", keys.odom("RUN", 0))})
+    steps = set(np.diff(ticks).tolist())
+    assert every == 2 and steps == {2}, f"world_hz {rt.world_hz}, control_hz {rt.control_hz}: every {every}, odometry tick steps {steps}"
+    assert len(ticks) >= 0.9 * 3.0 * rt.control_hz, f"{len(ticks)} odometry ticks in 3 s at {rt.control_hz:g} Hz"
+
+
+def test_odometry_every_keeps_the_odometry_rate_at_or_above_the_control_rate():
+    for world_hz, control_hz, every in ((100, 50, 2), (100, 20, 5), (100, 30, 3), (100, 60, 1), (100, 100, 1), (50, 100, 1), (1000, 50, 20)):
+        got = odometry_every(world_hz, control_hz)
+        assert got == every and world_hz / got >= min(control_hz, world_hz), f"world_hz {world_hz}, control_hz {control_hz}: every {got}, want {every}"
 
 
 @pytest.mark.slow
@@ -257,7 +272,7 @@ def test_realtime_oversubscribed_machine_keeps_the_worlds_link(tmp_path):
 
 
 def test_states_come_only_from_the_cells_around_a_robot(tmp_path):
-    """Three groups of three robots 40 m apart (R + margin = 10 m): each robot receives its group's
+    """Three groups of three robots 40 m apart (R + margin = 9 m): each robot receives its group's
     states and never one from another group -- a command's rx lists name every state message taken in."""
     groups = [[(gx + dx, dy) for dx, dy in ((0.0, 0.0), (4.0, 0.0), (2.0, 3.5))] for gx in (0.0, 40.0, 80.0)]
     starts = [RobotStart(x=x, y=y, theta=0.3, v=0.2) for grp in groups for x, y in grp]

@@ -25,7 +25,8 @@ blocking ``recv`` on the command channel: a liveliness change (or a one-second w
 it with an empty local sample on the ``robot/wake/cmd`` key, so no polling burns the CPU the
 robots need. Realtime: after a warm-up at X_0 (the clock held until every robot commands with
 the neighbours it should have heard, at most ``realtime.WARM_UP_S``), steps of 1/world_hz simulated seconds
-at world_hz x time_scale per wall second with the latest command of each robot; nothing waits.
+at world_hz x time_scale per wall second with the latest command of each robot, its beta and
+odometry sent at the robots' control rate (every ``realtime.odometry_every`` ticks); nothing waits.
 """
 
 from __future__ import annotations

@@ -15,14 +15,24 @@ if TYPE_CHECKING:
 WARM_UP_S = 5.0  # longest hold of the clock at t = 0 for the robots to hear each other
 
 
+def odometry_every(world_hz: float, control_hz: float) -> int:
+    """World ticks per odometry (and beta) sent: the largest whole number that keeps the odometry
+    rate at or above the robots' control rate. A robot takes the newest odometry once per control
+    step, so more of them (100 Hz for 50 Hz control was two per step, 20 Hz five) only cost every
+    process (the world's encodes and puts, the router, each robot's intake) and told it nothing."""
+    return max(1, int(world_hz // control_hz))
+
+
 def run(self: World) -> None:
     """The realtime clock: steps at world_hz x time_scale per wall second with each robot's latest command."""
-    period = self.dt / self.scn.runtime.time_scale  # wall seconds per step
+    rt = self.scn.runtime
+    period = self.dt / rt.time_scale  # wall seconds per step
+    every = odometry_every(rt.world_hz, rt.control_hz)
     latest: dict[int, protocol.Command] = {}
     self.running = True
     self.status("running")
     if not self.start_tick:  # a resumed world's robots heard each other long ago
-        _warm_up(self, period, latest)
+        _warm_up(self, period * every, latest)
     t0 = self._last_status = self._last_health = time.monotonic() - self.start_tick * period
     for k in range(self.start_tick, self.ticks):
         self._set_tick(k)
@@ -34,7 +44,8 @@ def run(self: World) -> None:
         _, died = self._apply_liveness()
         for i in died:
             latest.pop(i, None)
-        self.publish_tick()
+        if k % every == 0:  # absolute ticks: a resumed world sends on the same ones
+            self.publish_tick()
         _latest_commands(self, latest)
         self._step(latest, k - self.brake_window)  # runtime.brake_after: a late robot's last command holds till then
         self._tick_done()

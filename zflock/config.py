@@ -128,8 +128,8 @@ class Runtime(_Conf):
     control_hz: Annotated[float, Meta(gt=0, le=10_000)] = 50.0  # realtime robot control loop
     world_hz: Annotated[float, Meta(gt=0, le=10_000)] = 100.0  # realtime world integration
     time_scale: Annotated[float, Meta(gt=0, le=1000)] = 1.0  # simulated s per wall s (realtime)
-    cell_size: Positive = 4.0  # side of a key-space grid cell [m]
-    subscribe_margin: NonNegative = 2.0  # cells cover range + margin; re-subscribe after margin/2 [m]
+    cell_size: Positive = 3.0  # side of a key-space grid cell [m]; 3 m / 1 m margin: 8.8 states heard, not 11.6 (4 m / 2 m)
+    subscribe_margin: NonNegative = 1.0  # cells cover range + margin; re-subscribe after margin/2 [m]
     stale_after: Positive = 0.5  # realtime: a neighbour state older than this is ignored [s]
     # Realtime: the world brakes a robot whose latest command is older than this [s]; not
     # stale_after: on 2 loaded cores commands lag up to ~1.4 s, and braking at 0.5 s stopped

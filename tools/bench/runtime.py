@@ -282,7 +282,7 @@ def _levers(free: Scenario, base: Path, duration: float) -> list[tuple[str, str,
     rows: list[tuple[str, str, str]] = []
     # Levers, each a shorter lockstep paper-free run: cell size / margin (deliveries vs
     # re-subscriptions) and the recorder's share.
-    for label, cell, margin, rec in (("cells 2 m, margin 1 m", 2.0, 1.0, True), ("cells 8 m, margin 2 m", 8.0, 2.0, True),
+    for label, cell, margin, rec in (("cells 2 m, margin 1 m", 2.0, 1.0, True), ("cells 4 m, margin 2 m", 4.0, 2.0, True),
                                      ("default cells, no recorder", None, None, False)):
         rt_ = msgspec.structs.replace(free.runtime, cell_size=cell or free.runtime.cell_size, subscribe_margin=margin or free.runtime.subscribe_margin)
         v = msgspec.structs.replace(free, runtime=rt_, timing=Timing(dt=free.timing.dt, duration=duration))

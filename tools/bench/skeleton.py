@@ -2,8 +2,8 @@
 
 The same processes (router, world, recorder, one process per robot), the same keys (cell
 subscriptions of ``R + margin`` around each robot, ``keys.*``), the same message sizes and
-counts per tick (odometry to each robot; each robot's state and command, its rx log inside; the recorder
-subscribed to ``zflock/<run>/**``) and the same congestion control — with the laws, the
+counts per tick (odometry to each robot, in realtime at the control rate; each robot's state and
+command, its rx log inside; the world's graph; the recorder subscribed to ``zflock/<run>/**``) and the same congestion control — with the laws, the
 validation, the physics and the recording replaced by no-ops: payloads are real encoded messages
 built once, sent as bytes, counted on arrival and never decoded. What zflock's runtime costs
 beyond this is its own work; ``bench.runtime --parts skeleton,capacity`` reports every figure as
@@ -49,7 +49,11 @@ def _payloads(run: str, neighbours: int = 4, heard: int = 12) -> dict[str, bytes
 def world(session: zenoh.Session, args: argparse.Namespace) -> str:
     run, n, cc = args.run, args.robots, tick_congestion(args.mode)
     pay = _payloads(run)
+    edges = 4 * n  # a robot's usual neighbour count in the paper's flock
+    src, dst = [i // 4 for i in range(edges)], [(i // 4 + 1 + i % 4) % n for i in range(edges)]
+    graph_msg = protocol.encode(protocol.Graph(run=run, tick=1234, t_ns=12_340_000_000, src=src, dst=dst))
     odom = [session.declare_publisher(keys.odom(run, i), congestion_control=cc) for i in range(n)]
+    graph = session.declare_publisher(keys.graph(run), congestion_control=cc)
     # The end is sent with BLOCK: the recorder stops on it, and a realtime flood may DROP a sample.
     status = session.declare_publisher(keys.status(run), congestion_control=zenoh.CongestionControl.BLOCK)
     cmds = session.declare_subscriber(keys.cmd(run, "*"), zenoh.handlers.FifoChannel(65536))
@@ -65,16 +69,19 @@ def world(session: zenoh.Session, args: argparse.Namespace) -> str:
                 p.put(pay["odom"])
             for _ in range(n):  # the barrier: N commands (the skeleton's robots never die)
                 cmds.recv()
+            graph.put(graph_msg)
     else:
         period = 1.0 / args.hz
         for k in range(args.ticks):
             delay = t0 + k * period - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)
-            for p in odom:
-                p.put(pay["odom"])
+            if k % args.odom_every == 0:  # zflock's world: odometry at the control rate
+                for p in odom:
+                    p.put(pay["odom"])
             while cmds.try_recv() is not None:
                 pass
+            graph.put(graph_msg)
     wall = time.perf_counter() - t0
     status.put(pay["status"])
     for p in odom:
@@ -154,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--robots", type=int, default=0)
     ap.add_argument("--ticks", type=int, default=0)
     ap.add_argument("--hz", type=float, default=50.0, help="realtime: world steps or robot control steps per second")
+    ap.add_argument("--odom-every", type=int, default=1, help="realtime: world ticks per odometry")
     ap.add_argument("--id", type=int, default=0)
     ap.add_argument("--x", type=float, default=0.0)
     ap.add_argument("--y", type=float, default=0.0)
@@ -184,6 +192,7 @@ def run(scn, folder, *, timeout_s: float = 1800.0) -> dict:
 
     from zflock.layouts import initial_state
     from zflock.tools.launcher import ROBOT_NICE, Launch, start_router
+    from zflock.world.realtime import odometry_every
 
     launch = Launch(folder)
     procs: dict[str, subprocess.Popen] = {}
@@ -208,7 +217,8 @@ def run(scn, folder, *, timeout_s: float = 1800.0) -> dict:
             start(f"robot{i}", ["agent", *common, "--id", str(i), f"--x={float(st.x[i])!r}", f"--y={float(st.y[i])!r}",
                                 "--cell", repr(rt.cell_size), "--radius", repr(scn.params.R + rt.subscribe_margin),
                                 "--hz", repr(rt.control_hz * rt.time_scale)], nice=ROBOT_NICE)
-        start("world", ["world", *common, "--robots", str(scn.robots), "--ticks", str(ticks), "--hz", repr(rt.world_hz * rt.time_scale)])
+        start("world", ["world", *common, "--robots", str(scn.robots), "--ticks", str(ticks), "--hz", repr(rt.world_hz * rt.time_scale),
+                        "--odom-every", str(odometry_every(rt.world_hz, rt.control_hz))])
         cpu0 = cpu = None
         deadline = time.monotonic() + timeout_s
         while procs["world"].poll() is None and time.monotonic() < deadline:
