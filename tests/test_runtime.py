@@ -244,7 +244,7 @@ def test_odometry_every_keeps_the_odometry_rate_at_or_above_the_control_rate():
 def test_realtime_full_length_meets_goals(tmp_path, name):
     # The obstacle study converges its speeds late (~121 s of 200) and a late disturbance undoes
     # that; 15 robots at 50 Hz are beyond this machine's realtime capacity today (BENCHMARKS.md,
-    # issue 11: 10-30 robots meet 99 % of deadlines), so it runs at half speed (time_scale 0.5:
+    # issue 11: 20-25 zflock robots meet 99 % of deadlines), so it runs at half speed (time_scale 0.5:
     # the same realtime semantics, own clocks and stale states, with CPU to spare).
     scenario = name if name == "paper-free" else write_scenario(tmp_path / f"{name}.toml", load_scenario(name), time_scale=0.5)
     g, _run = zflock_run(scenario, tmp_path / "out", "--mode", "realtime", timeout_s=3600)
