@@ -223,12 +223,14 @@ def test_realtime_smoke(tmp_path):
     assert g["recording"]["commands_missing"] == 0, f"a 15-robot realtime run lost commands: {g['recording']}"
     assert g["d_min"] > 1.0, f"d_min {g['d_min']}"
     # Odometry at the control rate (world.realtime.odometry_every): world_hz 100 / control_hz 50,
-    # so robot 0's odometry ticks are the even ones, one after another (the warm-up repeats tick 0).
+    # so robot 0's odometry ticks are the even ones (the warm-up repeats tick 0; realtime DROPs, so
+    # a lost one may leave a gap of 4).
     rt = load_scenario(path).runtime
     every = odometry_every(rt.world_hz, rt.control_hz)
     ticks = sorted({m.tick for m in messages(run / "run.mcap", keys.odom("RUN", 0))})
     steps = set(np.diff(ticks).tolist())
-    assert every == 2 and steps == {2}, f"world_hz {rt.world_hz}, control_hz {rt.control_hz}: every {every}, odometry tick steps {steps}"
+    assert every == 2 and min(steps) == 2 and all(d % 2 == 0 for d in steps), (
+        f"world_hz {rt.world_hz}, control_hz {rt.control_hz}: every {every}, odometry tick steps {steps}")
     assert len(ticks) >= 0.9 * 3.0 * rt.control_hz, f"{len(ticks)} odometry ticks in 3 s at {rt.control_hz:g} Hz"
 
 
